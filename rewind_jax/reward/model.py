@@ -1,0 +1,180 @@
+"""The ReWiND reward model ("cross-modal sequential aggregator", REFERENCE §2) and prefix inference.
+
+Tokens are ``[text, f_0 .. f_{F-1}]``; a causal post-LN transformer encoder reads them and a small head
+maps each frame token to a progress value in (0, 1). Order comes from the causal mask; the only
+positional signal is one learned vector added to the first frame (``pos_embedding="first"``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardModelConfig:
+    """Reward-model architecture (defaults = the paper's 13,332,993-parameter model)."""
+
+    frame_dim: int = 768
+    """Width of a frame embedding (DINOv2 ViT-B/14: 768)."""
+    text_dim: int = 384
+    """Width of an instruction embedding (MiniLM: 384)."""
+    d_model: int = 512
+    """Transformer width."""
+    num_heads: int = 8
+    """Attention heads."""
+    num_layers: int = 4
+    """Post-LN transformer encoder layers."""
+    ff_dim: int = 2048
+    """Feed-forward width (ReLU)."""
+    head_dim: int = 256
+    """Hidden width of the progress head."""
+    dropout: float = 0.1
+    """Dropout in attention weights, residual branches, the feed-forward and the head."""
+    num_frames: int = 16
+    """Frames per clip; longer clips are subsampled, shorter ones padded with their last frame."""
+    pos_embedding: Literal["first", "all", "none"] = "first"
+    """'first': one learned vector on the first frame only (paper); 'all': a learned vector per frame
+    position (the paper's ablation); 'none': order from the causal mask alone."""
+    ln_eps: float = 1e-5
+    """LayerNorm epsilon (PyTorch default)."""
+
+
+class _SelfAttention(nn.Module):
+    """PyTorch-style multi-head self-attention (fused in-projection, dropout on the weights)."""
+
+    d_model: int
+    num_heads: int
+    dropout: float
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, deterministic: bool):
+        b, n, _ = x.shape
+        hd = self.d_model // self.num_heads
+        qkv = nn.Dense(3 * self.d_model, dtype=self.dtype, name="in_proj")(x)
+        q, k, v = jnp.split(qkv.reshape(b, n, 3, self.num_heads, hd), 3, axis=2)
+        q, k, v = (t[:, :, 0] for t in (q, k, v))  # (b, n, h, hd)
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(hd).astype(self.dtype)
+        logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
+        w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(self.dtype)
+        w = nn.Dropout(self.dropout)(w, deterministic=deterministic)
+        out = jnp.einsum("bhqk,bkhd->bqhd", w, v).reshape(b, n, self.d_model)
+        return nn.Dense(self.d_model, dtype=self.dtype, name="out_proj")(out)
+
+
+class _EncoderLayer(nn.Module):
+    """torch.nn.TransformerEncoderLayer(norm_first=False, activation='relu')."""
+
+    cfg: RewardModelConfig
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, deterministic: bool):
+        c = self.cfg
+        drop = functools.partial(nn.Dropout(c.dropout), deterministic=deterministic)
+        a = _SelfAttention(c.d_model, c.num_heads, c.dropout, self.dtype, name="self_attn")(x, mask, deterministic)
+        x = nn.LayerNorm(epsilon=c.ln_eps, dtype=self.dtype, name="norm1")(x + drop(a))
+        h = nn.Dense(c.ff_dim, dtype=self.dtype, name="linear1")(x)
+        h = nn.Dense(c.d_model, dtype=self.dtype, name="linear2")(drop(nn.relu(h)))
+        return nn.LayerNorm(epsilon=c.ln_eps, dtype=self.dtype, name="norm2")(x + drop(h))
+
+
+class ReWiNDTransformer(nn.Module):
+    """frames (B, F, frame_dim), text (B, text_dim) -> progress (B, F) in (0, 1).
+
+    ``dtype`` is the computation dtype (bfloat16 for fast matmuls); parameters stay float32.
+    """
+
+    cfg: RewardModelConfig
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, frames, text, deterministic: bool = True):
+        c = self.cfg
+        b, f, _ = frames.shape
+        v = nn.Dense(c.d_model, dtype=self.dtype, name="video_proj")(frames.astype(self.dtype))
+        t = nn.Dense(c.d_model, dtype=self.dtype, name="text_proj")(text.astype(self.dtype))
+        if c.pos_embedding == "first":
+            pos = self.param("first_pos_embed", nn.initializers.normal(1.0), (1, c.d_model))
+            v = v.at[:, 0].add(pos[0].astype(self.dtype))
+        elif c.pos_embedding == "all":
+            pos = self.param("pos_embed", nn.initializers.normal(1.0), (c.num_frames, c.d_model))
+            v = v + pos[None, :f].astype(self.dtype)
+        elif c.pos_embedding != "none":
+            raise ValueError(f"pos_embedding must be 'first', 'all' or 'none', got {c.pos_embedding!r}")
+        x = jnp.concatenate([t[:, None], v], axis=1)  # (b, 1 + f, d)
+        n = f + 1
+        mask = jnp.tril(jnp.ones((n, n), bool))[None, None]  # token k sees 0..k
+        for i in range(c.num_layers):
+            x = _EncoderLayer(c, self.dtype, name=f"layer_{i}")(x, mask, deterministic)
+        h = nn.Dense(c.head_dim, dtype=self.dtype, name="head_0")(x[:, 1:])
+        h = nn.LayerNorm(epsilon=c.ln_eps, dtype=self.dtype, name="head_1")(h)
+        h = nn.gelu(h, approximate=False)
+        h = nn.Dropout(c.dropout)(h, deterministic=deterministic)
+        out = nn.Dense(1, dtype=self.dtype, name="head_4")(h)[..., 0]
+        return jax.nn.sigmoid(out.astype(jnp.float32))
+
+
+def init_params(key: jax.Array, cfg: RewardModelConfig):
+    """Float32 parameters for ``cfg``."""
+    model = ReWiNDTransformer(cfg)
+    frames = jnp.zeros((1, cfg.num_frames, cfg.frame_dim), jnp.float32)
+    text = jnp.zeros((1, cfg.text_dim), jnp.float32)
+    return model.init(key, frames, text, deterministic=True)["params"]
+
+
+def count_params(params) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
+
+
+def clip_indices(length: jax.Array, num_frames: int) -> jax.Array:
+    """Frame indices (num_frames,) of a clip of ``length`` real frames, resampled as in training.
+
+    length >= num_frames: evenly spaced floor(j * (length-1) / (num_frames-1)) (linspace subsampling,
+    computed in integers so it is exact); shorter: 0..length-1 then the last frame repeated.
+    """
+    j = jnp.arange(num_frames)
+    length = jnp.asarray(length, jnp.int32)
+    sub = (j * (length - 1)) // (num_frames - 1)
+    pad = jnp.minimum(j, length - 1)
+    return jnp.where(length >= num_frames, sub, pad)
+
+
+def last_real_position(length: jax.Array, num_frames: int) -> jax.Array:
+    """Position of the last real frame in a resampled clip."""
+    return jnp.minimum(length, num_frames) - 1
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "chunk", "dtype"))
+def prefix_rewards(params, frames, lengths, text, *, cfg: RewardModelConfig, chunk: int = 256,
+                   dtype=jnp.float32):
+    """Reward of every prefix of every trajectory, in one compiled call.
+
+    frames (B, T, D) zero-padded, lengths (B,) int, text (B, E) -> (B, T) float32 where entry t is
+    R(frames[0..t], text) read at the prefix's last real frame after resampling it to ``num_frames``
+    exactly as in training. Entries t >= length are 0. ``chunk`` clips are evaluated per model call.
+    """
+    b, t, _ = frames.shape
+    nf = cfg.num_frames
+    prefix_len = jnp.arange(1, t + 1)  # (T,)
+    idx = jax.vmap(lambda L: clip_indices(L, nf))(prefix_len)  # (T, nf)
+    pos = last_real_position(prefix_len, nf)  # (T,)
+    model = ReWiNDTransformer(cfg, dtype=dtype)
+
+    def one_clip(args):
+        bi, ti = args
+        clip = frames[bi, idx[ti]]  # (nf, D)
+        out = model.apply({"params": params}, clip[None], text[bi][None], deterministic=True)[0]
+        return out[pos[ti]]
+
+    bi, ti = jnp.meshgrid(jnp.arange(b), jnp.arange(t), indexing="ij")
+    flat = (bi.reshape(-1), ti.reshape(-1))
+    rewards = jax.lax.map(one_clip, flat, batch_size=chunk).reshape(b, t)
+    valid = jnp.arange(t)[None, :] < lengths[:, None]
+    return jnp.where(valid, rewards, 0.0)
