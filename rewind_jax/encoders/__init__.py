@@ -218,18 +218,24 @@ class EncoderMismatchError(ValueError):
 
 
 def check_encoder_compat(store_metadata: dict, expected_name: str, expected_dim: int, what: str = "store",
-                         key: str = "frame_encoder") -> None:
-    """Raise EncoderMismatchError unless ``store_metadata[key]`` names ``expected_name`` with ``expected_dim``.
+                         kind: str = "frame") -> None:
+    """Raise EncoderMismatchError unless the store's ``<kind>_encoder`` is ``expected_name`` at ``expected_dim``.
 
-    store_metadata: the TrajectoryStore's metadata dict (its ``frame_encoder`` / ``text_encoder`` entries
-    are what :func:`rewind_jax.encoders.encode.encode_episodes` writes).
+    store_metadata: a TrajectoryStore's metadata; the encode step writes ``frame_encoder`` /
+    ``text_encoder`` (names) and the store writes ``frame_dim`` / ``text_dim``. kind: "frame" or "text".
     """
-    enc = store_metadata.get(key) if isinstance(store_metadata, dict) else None
-    if not isinstance(enc, dict) or "name" not in enc:
+    if kind not in ("frame", "text"):
+        raise ValueError(f"kind is {kind!r}, expected 'frame' or 'text'")
+    md = store_metadata if isinstance(store_metadata, dict) else {}
+    name = md.get(f"{kind}_encoder")
+    if isinstance(name, dict):
+        name = name.get("name")
+    dim = md.get(f"{kind}_dim", (md.get(f"{kind}_encoder_info") or {}).get("dim"))
+    if not name:
         raise EncoderMismatchError(
-            f"{what}: metadata has no {key!r} record (name, dim); it was not written by the encode step, "
-            f"so it cannot be checked against the expected {expected_name!r} ({expected_dim}-D)")
-    if enc["name"] != expected_name or int(enc.get("dim", -1)) != int(expected_dim):
+            f"{what}: metadata has no '{kind}_encoder' name, so it cannot be checked against the expected "
+            f"{expected_name!r} ({expected_dim}-D); re-encode it with rewind_jax.encoders.encode")
+    if name != expected_name or dim is None or int(dim) != int(expected_dim):
         raise EncoderMismatchError(
-            f"{what}: embeddings were made by {key} {enc['name']!r} ({enc.get('dim')}-D), but the model is "
-            f"configured for {expected_name!r} ({expected_dim}-D); re-encode the episodes or change the config")
+            f"{what}: {kind} embeddings were made by {name!r} ({dim}-D), but the model is configured for "
+            f"{expected_name!r} ({expected_dim}-D); re-encode the episodes or change the config")
