@@ -144,3 +144,16 @@ def test_learning_curves_errors(tmp_path):
         C.learning_curves([tmp_path / "bad"], tmp_path / "o")
     with pytest.raises(FileNotFoundError, match="metrics.jsonl not found"):
         C.learning_curves([tmp_path / "missing"], tmp_path / "o")
+
+
+def test_mp4_falls_back_to_gif_without_ffmpeg(tmp_path, monkeypatch):
+    import imageio.v2
+
+    def no_ffmpeg(*args, **kwargs):
+        raise RuntimeError("no ffmpeg backend")
+
+    monkeypatch.setattr(imageio.v2, "get_writer", no_ffmpeg)
+    frames = np.zeros((4, 32, 32, 3), np.uint8)
+    p = video.write_reward_video(frames, np.linspace(0, 1, 4), tmp_path / "ep.mp4")
+    assert p == str(tmp_path / "ep.gif") and not os.path.exists(tmp_path / "ep.mp4")
+    assert iio.imread(p).shape[0] == 4
