@@ -1,0 +1,95 @@
+"""Typed configuration of every phase, and the named presets.
+
+``python train.py --preset tiny --help`` shows every field with its docstring. A preset is a complete
+``Config``; flags override its fields. Each run folder stores the resolved config as JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from rewind_jax.data.clips import ClipSamplerConfig
+from rewind_jax.reward.model import RewardModelConfig
+from rewind_jax.reward.trainer import RewardTrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticDataConfig:
+    """The synthetic store used when no --data.train is given (nothing on disk needed)."""
+
+    seed: int = 0
+    """Fixes the synthetic tasks (start/goal/instruction vectors)."""
+    num_tasks: int = 6
+    """Synthetic tasks."""
+    demos_per_task: int = 5
+    """Training demos per task (held-out demos: the same count, another demo seed)."""
+    min_length: int = 12
+    """Shortest trajectory (frames)."""
+    max_length: int = 40
+    """Longest trajectory (frames)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the reward phase's embedded trajectories come from."""
+
+    train: str | None = None
+    """TrajectoryStore HDF5 (or a release embedding HDF5) of target-task demos; None = synthetic store."""
+    oxe: str | None = None
+    """Optional OXE TrajectoryStore / release OXE embedding file mixed in at sampler.oxe_fraction."""
+    eval: str | None = None
+    """Held-out store for periodic evaluation and best-checkpoint selection (synthetic: held-out demos)."""
+    synthetic: SyntheticDataConfig = SyntheticDataConfig()
+    """Synthetic-store settings (used only when train is None)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """rewind-jax training: reward model, offline IQL pre-training, online SAC fine-tuning."""
+
+    phase: Literal["reward", "offline", "online"] = "reward"
+    """Which ReWiND phase to run."""
+    preset: Literal["metaworld", "tiny", "koch"] = "metaworld"
+    """Named defaults: 'metaworld' (the paper), 'tiny' (CPU smoke run in minutes), 'koch' (real robot)."""
+    out: str = "runs/reward"
+    """Run folder: config.json, checkpoints/, metrics.jsonl."""
+    resume: bool = False
+    """Continue the run in --out from its last checkpoint (same config required)."""
+    log_backend: Literal["none", "wandb", "tensorboard"] = "none"
+    """Extra metrics sink besides metrics.jsonl (needs the package installed)."""
+    progress: bool = True
+    """Show a progress bar."""
+    data: DataConfig = DataConfig()
+    """Reward-phase data."""
+    model: RewardModelConfig = RewardModelConfig()
+    """Reward-model architecture."""
+    sampler: ClipSamplerConfig = ClipSamplerConfig()
+    """Reward-phase clip sampling (rewind, mismatch, rolled negatives, OXE mix)."""
+    reward: RewardTrainConfig = RewardTrainConfig()
+    """Reward-phase optimisation, evaluation and checkpointing."""
+
+
+def _tiny() -> Config:
+    return Config(
+        preset="tiny",
+        out="runs/tiny-reward",
+        model=RewardModelConfig(frame_dim=32, text_dim=16, d_model=64, num_heads=4, num_layers=2,
+                                ff_dim=128, head_dim=32),
+        sampler=ClipSamplerConfig(batch_size=64),
+        reward=RewardTrainConfig(steps=300, eval_every=50, log_every=10, steps_per_call=10),
+    )
+
+
+def _koch() -> Config:
+    # Real robot (REFERENCE §8): 10k reward steps.
+    return Config(preset="koch", out="runs/koch-reward", reward=RewardTrainConfig(steps=10_000, eval_every=500))
+
+
+PRESETS = {"metaworld": Config(), "tiny": _tiny(), "koch": _koch()}
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,274 @@
+"""Reward-model training: optimizer, jitted multi-step train call, held-out evaluation, the loop.
+
+Optimizer (REFERENCE §3, release): gradient-norm clip 1.0, coupled L2 weight decay 1e-4 (added to the
+gradient before Adam, as torch.optim.Adam(weight_decay=...) does), Adam, learning rate cosine from 1e-4
+to 1e-5 over the run's own length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import time
+from typing import Any, Literal, Mapping
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+from rewind_jax import parallel
+from rewind_jax.data.clips import ClipSamplerConfig, sample_batch
+from rewind_jax.data.store import TrajectoryStore
+from rewind_jax.reward.loss import progress_loss
+from rewind_jax.reward.model import ReWiNDTransformer, RewardModelConfig, init_params, prefix_rewards
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardTrainConfig:
+    """Optimisation and bookkeeping of the reward phase."""
+
+    steps: int = 2000
+    """Gradient steps (paper: 2k MetaWorld, 10k real robot)."""
+    lr: float = 1e-4
+    """Peak learning rate (Adam)."""
+    final_lr: float = 1e-5
+    """Learning rate at the last step (cosine decay over the run's own length)."""
+    weight_decay: float = 1e-4
+    """Coupled L2 weight decay added to the gradient before Adam (torch Adam's weight_decay)."""
+    grad_clip: float = 1.0
+    """Global gradient-norm clip."""
+    compute_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    """Matmul dtype (parameters stay float32); 'auto' = bfloat16 on GPU/TPU, float32 on CPU."""
+    steps_per_call: int = 10
+    """Train steps fused into one compiled call (lax.scan); logging/eval happen between calls."""
+    eval_every: int = 100
+    """Evaluate on the held-out store (and checkpoint) every this many steps."""
+    log_every: int = 10
+    """Write a metrics.jsonl line every this many steps."""
+    eval_batches: int = 4
+    """Fixed sampled batches for the held-out loss."""
+    best_metric: str = "eval/demo_spearman"
+    """Held-out metric that selects the 'best' checkpoint (higher is better)."""
+    num_devices: int | None = None
+    """Devices in the data-parallel mesh (None = all)."""
+    seed: int = 0
+    """PRNG seed of initialisation and sampling."""
+
+
+class RewardTrainState(flax.struct.PyTreeNode):
+    step: jax.Array
+    params: Any
+    opt_state: Any
+    rng: jax.Array  # raw uint32 key data (orbax-friendly)
+
+
+def make_optimizer(cfg: RewardTrainConfig) -> optax.GradientTransformation:
+    schedule = optax.cosine_decay_schedule(cfg.lr, max(cfg.steps, 1), alpha=cfg.final_lr / cfg.lr)
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.grad_clip),
+        optax.add_decayed_weights(cfg.weight_decay),
+        optax.scale_by_adam(),
+        optax.scale_by_learning_rate(schedule),
+    )
+
+
+def resolve_dtype(name: str):
+    if name == "auto":
+        return jnp.bfloat16 if jax.default_backend() in ("gpu", "tpu", "cuda", "rocm") else jnp.float32
+    return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[name]
+
+
+def create_state(model_cfg: RewardModelConfig, train_cfg: RewardTrainConfig) -> RewardTrainState:
+    k_init, k_run = jax.random.split(jax.random.PRNGKey(train_cfg.seed))
+    params = init_params(k_init, model_cfg)
+    opt_state = make_optimizer(train_cfg).init(params)
+    return RewardTrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state, rng=k_run)
+
+
+class RewardTrainer:
+    """Holds the compiled train/eval calls for one (model, sampler, optimiser, mesh) setting.
+
+    ``train(state, n)`` runs n steps in one call; data arrays live on the devices (replicated), the
+    sampled batch is sharded over the mesh's 'data' axis, parameters are replicated.
+    """
+
+    def __init__(self, model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig,
+                 train_cfg: RewardTrainConfig, target: TrajectoryStore, oxe: TrajectoryStore | None = None,
+                 mesh=None):
+        if target.frame_dim != model_cfg.frame_dim or target.text_dim != model_cfg.text_dim:
+            raise ValueError(
+                f"target store has frame_dim={target.frame_dim}, text_dim={target.text_dim} but the model "
+                f"expects frame_dim={model_cfg.frame_dim}, text_dim={model_cfg.text_dim}")
+        if oxe is not None:
+            target.check_compatible(oxe, "target vs OXE store")
+        self.model_cfg, self.sampler_cfg, self.train_cfg = model_cfg, sampler_cfg, train_cfg
+        self.mesh = mesh if mesh is not None else parallel.make_mesh(train_cfg.num_devices)
+        rows = sampler_cfg.batch_size * (2 if sampler_cfg.roll_negatives else 1)
+        if rows % self.mesh.devices.size:
+            raise ValueError(f"batch of {rows} rows does not divide over {self.mesh.devices.size} devices")
+        self.dtype = resolve_dtype(train_cfg.compute_dtype)
+        self.model = ReWiNDTransformer(model_cfg, dtype=self.dtype)
+        self.tx = make_optimizer(train_cfg)
+        rep = parallel.replicated(self.mesh)
+        self.target = jax.device_put(target.device_arrays(), rep)
+        self.oxe = None if oxe is None else jax.device_put(oxe.device_arrays(), rep)
+        self._batch_sharding = NamedSharding(self.mesh, P(parallel.DATA_AXIS))
+        self._train = jax.jit(self._train_impl, static_argnums=(3,), donate_argnums=(0,))
+        self._loss_on = jax.jit(self._loss_on_batch)
+
+    # -- compiled pieces --------------------------------------------------------------------------
+    def _sample(self, key, target, oxe):
+        batch = sample_batch(key, target, oxe, cfg=self.sampler_cfg)
+        return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, self._batch_sharding), batch)
+
+    def _loss(self, params, batch, dropout_key, deterministic):
+        pred = self.model.apply({"params": params}, batch["frames"], batch["text"],
+                                deterministic=deterministic, rngs={"dropout": dropout_key})
+        return progress_loss(pred, batch["progress"], batch["mask"]), pred
+
+    def _step(self, state: RewardTrainState, target, oxe):
+        rng, k_batch, k_drop = jax.random.split(state.rng, 3)
+        batch = self._sample(k_batch, target, oxe)
+        (loss, pred), grads = jax.value_and_grad(self._loss, has_aux=True)(state.params, batch, k_drop, False)
+        updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        m = batch["mask"]
+        metrics = {"train/loss": loss, "train/grad_norm": optax.global_norm(grads),
+                   "train/pred_mean": jnp.sum(pred * m) / jnp.maximum(jnp.sum(m), 1.0)}
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng), metrics
+
+    def _train_impl(self, state, target, oxe, n: int):
+        def body(s, _):
+            return self._step(s, target, oxe)
+        state, metrics = jax.lax.scan(body, state, None, length=n)
+        return state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+    def _loss_on_batch(self, params, key, target):
+        batch = self._sample(key, target, None)
+        loss, _ = self._loss(params, batch, key, True)
+        return loss
+
+    # -- public -----------------------------------------------------------------------------------
+    def init_state(self) -> RewardTrainState:
+        return parallel.replicate(self.mesh, create_state(self.model_cfg, self.train_cfg))
+
+    def place(self, state: RewardTrainState) -> RewardTrainState:
+        return parallel.replicate(self.mesh, state)
+
+    def train(self, state: RewardTrainState, n: int):
+        """n steps in one compiled call -> (state, mean metrics as floats)."""
+        state, metrics = self._train(state, self.target, self.oxe, int(n))
+        return state, {k: float(v) for k, v in metrics.items()}
+
+    def evaluate(self, params, store: TrajectoryStore, seed: int = 12345) -> dict[str, float]:
+        """Held-out loss on fixed sampled batches and demo-alignment Spearman on the store's demos."""
+        arrays = jax.device_put(store.device_arrays(), parallel.replicated(self.mesh))
+        keys = jax.random.split(jax.random.PRNGKey(seed), self.train_cfg.eval_batches)
+        losses = [float(self._loss_on(params, k, arrays)) for k in keys]
+        return {"eval/loss": float(np.mean(losses)),
+                "eval/demo_spearman": demo_alignment_spearman(params, self.model_cfg, store, self.dtype)}
+
+
+def canonical_texts(store: TrajectoryStore) -> np.ndarray:
+    """(K, E): each trajectory's task's first (canonical) training instruction."""
+    return store.instructions[store.instr_start[store.traj_task]]
+
+
+def demo_alignment_spearman(params, model_cfg: RewardModelConfig, store: TrajectoryStore,
+                            dtype=jnp.float32) -> float:
+    """Mean over tasks of the mean per-demo Spearman rho of prefix rewards vs time."""
+    from rewind_jax.eval.metrics import spearman  # eval is a later stage; import lazily
+    frames, lengths = store.padded()
+    rewards = np.asarray(prefix_rewards(params, jnp.asarray(frames), jnp.asarray(lengths),
+                                        jnp.asarray(canonical_texts(store)), cfg=model_cfg, dtype=dtype))
+    per_task: dict[int, list[float]] = {}
+    for k in range(store.num_trajectories):
+        if store.outcomes[k] not in ("demo", "success"):
+            continue
+        L = int(lengths[k])
+        per_task.setdefault(int(store.traj_task[k]), []).append(spearman(np.arange(L), rewards[k, :L]))
+    return float(np.mean([np.mean(v) for v in per_task.values()])) if per_task else float("nan")
+
+
+def train_reward(model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig, train_cfg: RewardTrainConfig,
+                 target: TrajectoryStore, out_dir: str, *, oxe: TrajectoryStore | None = None,
+                 eval_store: TrajectoryStore | None = None, resume: bool = False,
+                 run_config: dict | None = None, log_backend: str = "none", progress: bool = True,
+                 stop_after: int | None = None) -> dict:
+    """The reward phase: train, evaluate every ``eval_every`` steps, keep the last and best checkpoints.
+
+    ``run_config`` (JSON dict) is stored in ``out_dir/config.json``; a resumed run must match it.
+    ``stop_after`` ends the loop early at that step (used to test kill-and-resume). Returns a summary.
+    """
+    from tqdm.auto import tqdm
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints
+    from rewind_jax.logging import MetricsLogger
+
+    run_config = run_config or {"model": dataclasses.asdict(model_cfg)}
+    if not resume and os.path.exists(os.path.join(out_dir, "checkpoints", "last")) and \
+            os.listdir(os.path.join(out_dir, "checkpoints", "last")):
+        raise CheckpointError(f"{out_dir}: already holds checkpoints; pass --resume to continue it "
+                              "or choose another --out")
+    ckpt = RunCheckpoints(out_dir, run_config, ignore_on_resume=("resume", "reward.steps_per_call"))
+    trainer = RewardTrainer(model_cfg, sampler_cfg, train_cfg, target, oxe)
+    state = trainer.init_state()
+    start = 0
+    if resume and ckpt.latest_step() is not None:
+        state = trainer.place(ckpt.restore(state))
+        start = int(state.step)
+    logger = MetricsLogger(out_dir, resume_step=start if resume else None, backend=log_backend,
+                           config=run_config)
+    end = train_cfg.steps if stop_after is None else min(stop_after, train_cfg.steps)
+    bar = tqdm(total=train_cfg.steps, initial=start, disable=not progress, desc="reward", unit="step")
+    step, last_eval, t0 = start, {}, time.perf_counter()
+    while step < end:
+        boundary = min(_next_multiple(step, train_cfg.eval_every), _next_multiple(step, train_cfg.log_every), end)
+        n = min(train_cfg.steps_per_call, boundary - step)
+        state, metrics = trainer.train(state, n)
+        step += n
+        bar.update(n)
+        if step % train_cfg.log_every == 0 or step == end:
+            logger.log(step, metrics, phase="reward")
+            bar.set_postfix(loss=f"{metrics['train/loss']:.4f}")
+        if step % train_cfg.eval_every == 0 or step == train_cfg.steps:
+            if eval_store is not None:
+                last_eval = trainer.evaluate(state.params, eval_store)
+                logger.log(step, last_eval, phase="reward")
+                ckpt.maybe_save_best(step, state, last_eval.get(train_cfg.best_metric, float("nan")))
+            ckpt.save_last(step, state)
+    if step == end and ckpt.latest_step() != step:
+        ckpt.save_last(step, state)
+    bar.close()
+    logger.close()
+    ckpt.close()
+    return {"step": step, "seconds": time.perf_counter() - t0, **last_eval,
+            "final_train_loss": metrics.get("train/loss") if step > start else None}
+
+
+def _next_multiple(step: int, every: int) -> int:
+    return (step // every + 1) * every
+
+
+def load_reward_checkpoint(run_dir: str, which: str = "best"):
+    """(params, RewardModelConfig, run config dict) from a reward run folder.
+
+    which: "best" (falls back to "last" when the run had no held-out store) or "last".
+    """
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, read_config
+    cfg = read_config(run_dir)
+    if "model" not in cfg:
+        raise CheckpointError(f"{run_dir}/config.json: no 'model' section — not a reward run folder")
+    model_cfg = RewardModelConfig(**cfg["model"])
+    train_cfg = RewardTrainConfig(**cfg.get("reward", {}))
+    ckpt = RunCheckpoints(run_dir)
+    if which == "best" and ckpt.latest_step("best") is None:
+        which = "last"
+    target = jax.device_get(create_state(model_cfg, train_cfg))
+    state = ckpt.restore(target, which=which)
+    ckpt.close()
+    return state.params, model_cfg, cfg

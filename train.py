@@ -1,0 +1,62 @@
+"""rewind-jax training entry point: ``python train.py --phase reward|offline|online [--preset NAME] ...``.
+
+Parses a typed config (tyro) on top of a named preset and calls the phase's function; nothing else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+
+import tyro
+
+import configs
+
+
+def parse(argv: list[str]) -> configs.Config:
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="metaworld", choices=sorted(configs.PRESETS))
+    known, _ = pre.parse_known_args(argv)
+    return tyro.cli(configs.Config, default=configs.preset(known.preset), args=argv,
+                    description=configs.Config.__doc__)
+
+
+def run_reward(cfg: configs.Config) -> dict:
+    from rewind_jax.checkpoint import config_to_json
+    from rewind_jax.data.loading import open_store
+    from rewind_jax.data.synthetic import synthetic_store
+    from rewind_jax.reward.trainer import train_reward
+
+    m, d = cfg.model, cfg.data
+    if d.train is None:
+        s = d.synthetic
+        kw = dict(seed=s.seed, num_tasks=s.num_tasks, demos_per_task=s.demos_per_task,
+                  min_length=s.min_length, max_length=s.max_length, frame_dim=m.frame_dim, text_dim=m.text_dim)
+        target = synthetic_store(**kw)
+        eval_store = synthetic_store(**kw, demo_seed=s.seed + 777) if d.eval is None else open_store(d.eval, "data.eval")
+        print(f"[reward] no --data.train given: training on the synthetic store "
+              f"({target.num_trajectories} trajectories, {target.num_tasks} tasks)", file=sys.stderr)
+    else:
+        target = open_store(d.train, "data.train")
+        eval_store = open_store(d.eval, "data.eval") if d.eval else None
+    oxe = open_store(d.oxe, "data.oxe") if d.oxe else None
+    if eval_store is not None:
+        target.check_compatible(eval_store, "--data.train vs --data.eval")
+    run_config = config_to_json(cfg)
+    summary = train_reward(m, cfg.sampler, cfg.reward, target, cfg.out, oxe=oxe, eval_store=eval_store,
+                           resume=cfg.resume, run_config=run_config, log_backend=cfg.log_backend,
+                           progress=cfg.progress)
+    print(summary)
+    return summary
+
+
+def main(argv: list[str] | None = None):
+    cfg = parse(sys.argv[1:] if argv is None else argv)
+    if cfg.phase == "reward":
+        return run_reward(cfg)
+    raise SystemExit(f"--phase {cfg.phase}: not built yet")
+
+
+if __name__ == "__main__":
+    main()
