@@ -286,18 +286,21 @@ def _segments(ex: dict, length: int) -> list[tuple[int, int]]:
 
 
 def episodes_from_example(ex: dict[str, Any], *, dataset: str, keys: RLDSKeys | None = None,
-                          cameras: list[str] | None = None, num_frames: int | None = 16,
+                          cameras: list[str] | str | None = None, num_frames: int | None = 16,
                           min_steps: int = 5, image_size: tuple[int, int] | None = None,
                           where: str = "example", info: dict[str, Any] | None = None
                           ) -> Iterator[tuple[int, Episode | EpisodeSkipped]]:
     """Yield (segment index, Episode or EpisodeSkipped) for each episode of one parsed RLDS Example.
 
-    cameras: names from the key map to keep (default: the primary camera only). Episodes shorter
+    cameras: names from the key map to keep, "all", or None for the primary camera. Episodes shorter
     than ``min_steps`` steps or with an empty instruction are yielded as EpisodeSkipped.
     Raises RLDSError when a field is missing or malformed.
     """
     keys = keys or KEY_MAPS.get(dataset) or infer_keys(ex)
-    cams = cameras if cameras is not None else [next(iter(keys.cameras))]
+    if cameras == "all":
+        cams = list(keys.cameras)
+    else:
+        cams = list(cameras) if cameras is not None else [next(iter(keys.cameras))]
     for c in cams:
         if c not in keys.cameras:
             raise RLDSError(f"{where}: camera {c!r} is not in the key map of {dataset!r} (has {list(keys.cameras)})")
@@ -347,7 +350,7 @@ def episode_key(dataset: str, shard_path: str | os.PathLike, record: int, segmen
 
 
 def iter_shard(path: str | os.PathLike, *, dataset: str | None = None, keys: RLDSKeys | None = None,
-               cameras: list[str] | None = None, num_frames: int | None = 16, min_steps: int = 5,
+               cameras: list[str] | str | None = None, num_frames: int | None = 16, min_steps: int = 5,
                image_size: tuple[int, int] | None = None, skip_key: Callable[[str], bool] | None = None,
                report: ImportReport | None = None) -> Iterator[tuple[str, Episode]]:
     """Stream (key, Episode) from one RLDS TFRecord shard, one record in memory at a time.
@@ -366,7 +369,7 @@ def iter_shard(path: str | os.PathLike, *, dataset: str | None = None, keys: RLD
     except RLDSError:
         split = ""
     keys = keys or KEY_MAPS.get(dataset)
-    if keys is not None:
+    if keys is not None and cameras != "all":
         for c in cameras or []:
             if c not in keys.cameras:  # a config mistake, not a bad episode: fail before reading
                 raise RLDSError(f"{path}: camera {c!r} is not in the key map of {dataset!r} (has {list(keys.cameras)})")
@@ -408,7 +411,7 @@ def iter_shard(path: str | os.PathLike, *, dataset: str | None = None, keys: RLD
 
 
 def import_shard(path: str | os.PathLike, out_path: str | os.PathLike, *, dataset: str | None = None,
-                 keys: RLDSKeys | None = None, cameras: list[str] | None = None, num_frames: int | None = 16,
+                 keys: RLDSKeys | None = None, cameras: list[str] | str | None = None, num_frames: int | None = 16,
                  min_steps: int = 5, image_size: tuple[int, int] | None = None,
                  compression: str | None = "gzip") -> ImportReport:
     """Import one RLDS shard into the episode store at ``out_path`` (created or resumed).
@@ -422,6 +425,7 @@ def import_shard(path: str | os.PathLike, out_path: str | os.PathLike, *, datase
     report = ImportReport()
     meta = {"source": "rlds", "dataset": dataset, "shard": os.path.basename(path), "num_frames": num_frames,
             "cameras": cameras, "min_steps": min_steps, "image_size": image_size}
+    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
     with EpisodeStore(out_path, "a", metadata={**meta, "complete": False}) as store:
         for key, ep in iter_shard(path, dataset=dataset, keys=keys, cameras=cameras, num_frames=num_frames,
                                   min_steps=min_steps, image_size=image_size, skip_key=store.__contains__,
