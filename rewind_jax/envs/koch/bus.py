@@ -284,8 +284,10 @@ class DynamixelBus:
                 self.stats.timeouts += 1
                 return got
 
-    def _single(self, motor_id: int, packet: bytes, what: str, retries: int | None) -> P.Packet:
-        """A unicast transaction with retries; raises the typed error of the last attempt."""
+    def _single(self, motor_id: int, packet: bytes, what: str, retries: int | None,
+                allow_alert: bool = False) -> P.Packet:
+        """A unicast transaction with retries; raises the typed error of the last attempt, or
+        HardwareError (addr 70 read back) when the reply has the Alert bit and not ``allow_alert``."""
         attempts = 1 + (self.config.retries if retries is None else retries)
         err: DynamixelError | None = None
         with self.lock:
@@ -303,8 +305,8 @@ class DynamixelBus:
                     err = BusTimeout([motor_id], self.port_name, what)
             else:
                 raise err  # type: ignore[misc]
-        if isinstance(err, HardwareError):
-            raise self._hardware_error(motor_id)
+            if isinstance(err, HardwareError) and not allow_alert:
+                raise self._hardware_error(motor_id)
         return got  # type: ignore[return-value]
 
     def _status_error(self, pk: P.Packet, what: str) -> DynamixelError | None:
@@ -351,7 +353,7 @@ class DynamixelBus:
 
     def reboot(self, motor_id: int, retries: int | None = None) -> None:
         """REBOOT: clears a latched hardware error; the motor comes back with RAM at defaults, torque off."""
-        self._single(motor_id, P.reboot_packet(motor_id), "REBOOT", retries)
+        self._single(motor_id, P.reboot_packet(motor_id), "REBOOT", retries, allow_alert=True)
 
     def sync_read(self, name: str, ids=None, retries: int | None = None) -> SyncReadResult:
         """SYNC READ one register from ``ids`` (default: all); retries re-ask only the ids still missing."""

@@ -271,7 +271,8 @@ class Framer:
     """Incremental framer: feed bytes, get Packets (and BadPackets) out.
 
     Resynchronises on ``FF FF FD 00`` (an ``FF FF FD FD`` is stuffed payload, never a header), frames
-    by LEN, checks the CRC on the stuffed bytes, then unstuffs. After a bad frame it resumes the search
+    by LEN, checks the CRC on the stuffed bytes, then unstuffs. A header found inside a frame's body
+    proves that frame a false start. After a bad frame it resumes the search
     one byte after that header, so a corrupted LEN cannot swallow a following good packet.
     """
 
@@ -306,6 +307,12 @@ class Framer:
                 del buf[:1]
                 continue
             total = 7 + length
+            # stuffing keeps FF FF FD 00 out of a real body, so a header inside means a false start
+            # (e.g. garbage that looked like a header); without this a plausible LEN would stall framing
+            if buf.find(HEADER, 4, min(len(buf), total - 2)) >= 0:
+                out.append(BadPacket(buf[4], "header inside the frame (false start)"))
+                del buf[:1]
+                continue
             if len(buf) < total:
                 break
             frame = bytes(buf[:total])

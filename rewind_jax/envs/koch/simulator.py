@@ -221,6 +221,7 @@ class SimChain:
         self._rng = random.Random(seed)
         self.requests = 0
         self.log: list[int] = []  # instruction bytes seen (for tests)
+        self.hand = None  # optional callable(chain, t): a scripted operator moving limp joints
 
     # -- test / user API --------------------------------------------------------------------------
     def motor(self, motor_id: int) -> SimMotor:
@@ -260,6 +261,8 @@ class SimChain:
             now = self._clock()
             if dt is None:
                 dt, self._last = now - self._last, now
+            if self.hand is not None:
+                self.hand(self, now)
             for m in self.motors.values():
                 m.step(dt)
 
@@ -522,6 +525,48 @@ def arm_chain(kind: str, seed: int = 0, clock=time.monotonic) -> SimChain:
     return chain
 
 
+class SimRig:
+    """Several simulated arms, one pty each (e.g. kinds=("follower", "follower", "leader", "leader")).
+
+    ``ports[k]`` / ``chains[k]`` belong to ``kinds[k]``. Use as a context manager.
+    """
+
+    def __init__(self, kinds=("follower", "leader"), byte_time_s: float = 0.0, seed: int = 0):
+        self.kinds = tuple(kinds)
+        self.chains = [arm_chain(k, seed=seed + n) for n, k in enumerate(self.kinds)]
+        self.sims: list[PtySimulator] = []
+        try:
+            for c in self.chains:
+                self.sims.append(PtySimulator(c, byte_time_s=byte_time_s))
+        except Exception:
+            self.close()
+            raise
+        self.ports = [s.port for s in self.sims]
+
+    def close(self) -> None:
+        for s in self.sims:
+            s.close()
+
+    def __enter__(self) -> "SimRig":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def wiggle_hand(t0: float, amplitude: int = 300, hz: float = 0.1):
+    """A fake operator: limp joints follow slow sines of ``amplitude`` ticks about their start."""
+    import math
+    start: dict[int, float] = {}
+
+    def hand(chain: SimChain, now: float) -> None:
+        for i, m in chain.motors.items():
+            if not m.get("Torque_Enable"):
+                base = start.setdefault(i, m.count)
+                m.count = base + amplitude * math.sin(2 * math.pi * hz * (now - t0) + i)
+    return hand
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m rewind_jax.envs.koch.simulator",
                                  description="Simulated Koch v1.1 arms on pseudo-terminals (Ctrl-C to stop).")
@@ -531,24 +576,17 @@ def main(argv=None) -> None:
     ap.add_argument("--byte-time-us", type=float, default=0.0, help="emulated wire time per reply byte (10 at 1 Mbps)")
     a = ap.parse_args(argv)
     sims = []
+    t0 = time.monotonic()
     for k, kind in enumerate(a.arms):
-        sim = PtySimulator(arm_chain(kind, seed=k), byte_time_s=a.byte_time_us * 1e-6)
+        chain = arm_chain(kind, seed=k)
+        if a.wiggle and kind == "leader":
+            chain.hand = wiggle_hand(t0)
+        sim = PtySimulator(chain, byte_time_s=a.byte_time_us * 1e-6)
         sims.append((kind, sim))
         print(f"{kind}{k}: {sim.port}", flush=True)
-    t0 = time.monotonic()
     try:
         while True:
             time.sleep(0.05)
-            if a.wiggle:
-                import math
-                t = time.monotonic() - t0
-                for kind, sim in sims:
-                    if kind != "leader":
-                        continue
-                    with sim.chain.lock:
-                        for i, m in sim.chain.motors.items():
-                            if not m.get("Torque_Enable"):
-                                m.set_present(2047 + int(300 * math.sin(0.5 * t + i)))
     except KeyboardInterrupt:
         pass
     finally:
