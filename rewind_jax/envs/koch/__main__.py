@@ -1,0 +1,7 @@
+"""``python -m rewind_jax.envs.koch``: see cli.py."""
+
+import sys
+
+from rewind_jax.envs.koch.cli import main
+
+sys.exit(main())

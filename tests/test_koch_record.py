@@ -1,0 +1,168 @@
+"""Recording into the episode store, the robot env, interrupted recordings, and torch-free imports."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from rewind_jax.data.episodes import EpisodeStore
+from rewind_jax.envs.koch.arm import Arm, ArmConfig, ArmGroup
+from rewind_jax.envs.koch.bus import BusConfig
+from rewind_jax.envs.koch.cameras import CameraConfig, FakeCamera
+from rewind_jax.envs.koch.env import KochEnv, KochEnvConfig
+from rewind_jax.envs.koch.operator import OperatorQuit, ScriptedOperator
+from rewind_jax.envs.koch.record import RecordConfig, record
+from rewind_jax.envs.koch.simulator import SimRig, wiggle_hand
+from rewind_jax.envs.koch.teleop import Teleop, TeleopConfig
+
+KINDS = ("follower", "follower", "leader", "leader")  # left/right followers, left/right leaders
+
+
+def _bimanual(rig, max_relative_target=None):
+    cfg = lambda k, side, port: ArmConfig(kind=k, name=f"{side}_{k}", bus=BusConfig(port=port, timeout_s=0.1),
+                                         max_relative_target=max_relative_target)
+    f = ArmGroup([Arm(cfg("follower", s, p)) for s, p in zip(("left", "right"), rig.ports[:2])])
+    l = ArmGroup([Arm(cfg("leader", s, p)) for s, p in zip(("left", "right"), rig.ports[2:])])
+    return f.connect(), l.connect()
+
+
+def _cams():
+    return {n: FakeCamera(CameraConfig(name=n, width=32, height=24), seed=k) for k, n in enumerate(("top", "side"))}
+
+
+def test_record_episodes_into_store(tmp_path):
+    path = str(tmp_path / "koch.h5")
+    with SimRig(KINDS) as rig:
+        for ch in rig.chains[2:]:
+            ch.hand = wiggle_hand(time.monotonic(), amplitude=400, hz=2.0)
+        f, l = _bimanual(rig, max_relative_target=15.0)
+        cams = _cams()
+        tele = Teleop(f, l, cams, TeleopConfig(fps=100))
+        op = ScriptedOperator([{7: "success"}, {4: "reset"}, {}, {2: "quit"}])
+        cfg = RecordConfig(store_path=path, task="fold-towel", instruction="fold the towel in half", num_episodes=5,
+                           max_steps=12)
+        try:
+            keys = record(tele, op, cfg)
+        finally:
+            tele.close()
+        assert all(m.get("Torque_Enable") == 0 for ch in rig.chains for m in ch.motors.values())
+    assert keys == ["fold-towel/ep0000", "fold-towel/ep0001", "fold-towel/ep0002"]  # the quit one is discarded
+    with EpisodeStore(path) as st:
+        assert st.keys() == keys
+        lengths = [8, 5, 12]  # success at poll 7 -> 8 actions; reset at 4 -> 5; timeout -> max_steps
+        for key, t in zip(keys, lengths):
+            ep = st.read(key)
+            assert ep.actions.shape == (t, 12) and ep.proprio.shape == (t + 1, 12)
+            assert ep.extra["leader_action"].shape == (t, 12)
+            assert ep.frames["top"].shape == (t + 1, 24, 32, 3) and ep.frames["top"].dtype == np.uint8
+            assert ep.task == "fold-towel" and ep.instruction == "fold the towel in half"
+            # the clipped action is what was sent; it differs from the leader's where the cap bit
+            assert np.all(np.abs(ep.actions - ep.proprio[:-1]) <= 15.0 + 0.1)
+            # frames are the camera's consecutive frames, in order, one per observation
+            idx = [FakeCamera.frame_index(fr) for fr in ep.frames["side"]]
+            assert idx == sorted(idx) and len(set(idx)) == t + 1
+            assert np.all(np.diff(ep.extra["frame_time_top"]) >= 0)
+        e0, e1 = st.read(keys[0]), st.read(keys[1])
+        assert e0.outcome == "demo" and e0.success[-1] and not e0.success[:-1].any()
+        assert e1.outcome == "failure" and not e1.success.any()
+        assert np.abs(e0.extra["leader_action"] - e0.actions).max() > 0.0  # leader and sent actions both kept
+
+
+def test_env_reset_step_timeout_and_operator_signals():
+    with SimRig(KINDS[:2]) as rig:
+        f, _ = _bimanual_followers(rig)
+        op = ScriptedOperator([{2: "success"}, {}, {0: "reset"}])
+        env = KochEnv(f, _cams(), op, KochEnvConfig(fps=200, max_episode_steps=5))
+        obs, info = env.reset()
+        assert obs["proprio"].shape == (12,) and obs["proprio"].dtype == np.float32
+        assert obs["frames"]["top"].shape == (24, 32, 3) and obs["frames"]["top"].dtype == np.uint8
+        target = obs["proprio"].copy()
+        target[0] += 30.0  # left shoulder_pan
+        outs = [env.step(target) for _ in range(3)]
+        assert [o[2] for o in outs] == [False, False, True] and outs[-1][4]["success"]
+        assert all(o[1] == 0.0 and not o[3] for o in outs)
+        assert outs[-1][0]["proprio"][0] > obs["proprio"][0] + 1.0  # the follower moved toward the target
+        with pytest.raises(RuntimeError, match="before reset"):
+            env.step(target)
+        env.reset()
+        flags = [env.step(target)[2:4] for _ in range(5)]
+        assert flags == [(False, False)] * 4 + [(False, True)]  # truncated at max_episode_steps
+        env.reset()
+        with pytest.raises(ValueError, match="12 finite"):
+            env.step(np.zeros(11))
+        assert env.step(target)[2:4] == (False, True)  # operator reset
+        with pytest.raises(OperatorQuit):
+            env.reset()
+        env.close()
+        assert all(m.get("Torque_Enable") == 0 for ch in rig.chains for m in ch.motors.values())
+
+
+def _bimanual_followers(rig):
+    f = ArmGroup([Arm(ArmConfig(kind="follower", name=s, bus=BusConfig(port=p, timeout_s=0.1)))
+                  for s, p in zip(("left", "right"), rig.ports)])
+    return f.connect(), None
+
+
+RECORDER = textwrap.dedent("""
+    import sys, time
+    from rewind_jax.envs.koch.arm import Arm, ArmConfig, ArmGroup
+    from rewind_jax.envs.koch.bus import BusConfig
+    from rewind_jax.envs.koch.cameras import CameraConfig, FakeCamera
+    from rewind_jax.envs.koch.operator import ScriptedOperator
+    from rewind_jax.envs.koch.record import RecordConfig, record
+    from rewind_jax.envs.koch.simulator import SimRig
+    from rewind_jax.envs.koch.teleop import Teleop, TeleopConfig
+
+    class Marking(ScriptedOperator):
+        def wait_start(self, prompt):
+            ok = super().wait_start(prompt)
+            if self.episode == 2:
+                print("RECORDING-EPISODE-3", flush=True)
+            return ok
+
+    rig = SimRig(["follower", "leader"])
+    mk = lambda k, p: Arm(ArmConfig(kind=k, name=k, bus=BusConfig(port=p, timeout_s=0.1))).connect()
+    tele = Teleop(ArmGroup([mk("follower", rig.ports[0])]), ArmGroup([mk("leader", rig.ports[1])]),
+                  {"top": FakeCamera(CameraConfig(name="top", width=16, height=12))}, TeleopConfig(fps=100))
+    record(tele, Marking([{3: "success"}, {5: "success"}, {}]),
+           RecordConfig(store_path=sys.argv[1], task="t", num_episodes=3, max_steps=100000))
+""")
+
+
+def test_killed_recording_keeps_finished_episodes(tmp_path):
+    path = str(tmp_path / "killed.h5")
+    proc = subprocess.Popen([sys.executable, "-c", RECORDER, path], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.strip() == "RECORDING-EPISODE-3", (line, proc.stderr.read() if proc.poll() is not None else "")
+        time.sleep(0.3)  # well into episode 3
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    with EpisodeStore(path, "a") as st:  # append mode: reopening for more recording works
+        assert st.keys() == ["t/ep0000", "t/ep0001"]
+        for key, t in zip(st.keys(), (4, 6)):
+            ep = st.read(key)
+            assert ep.length == t and ep.frames["top"].shape == (t + 1, 12, 16, 3) and ep.success[-1]
+
+
+def test_bridge_imports_without_torch_or_jax():
+    code = ("import sys\n"
+            "import rewind_jax.envs.koch.protocol, rewind_jax.envs.koch.bus, rewind_jax.envs.koch.arm\n"
+            "import rewind_jax.envs.koch.calibration, rewind_jax.envs.koch.cameras, rewind_jax.envs.koch.teleop\n"
+            "import rewind_jax.envs.koch.record, rewind_jax.envs.koch.env, rewind_jax.envs.koch.simulator\n"
+            "import rewind_jax.envs.koch.operator, rewind_jax.envs.koch.cli\n"
+            "bad = [m for m in ('torch', 'jax', 'flax', 'cv2') if m in sys.modules]\n"
+            "print('LOADED', bad)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "LOADED []"
