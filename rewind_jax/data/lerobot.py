@@ -398,8 +398,11 @@ def import_lerobot(source: str | os.PathLike, out_path: str | os.PathLike, *, ca
             if ep is None:
                 report.errors.append(err)
             else:
-                store.append(key, ep, compression=compression)
-                report.written += 1
+                try:
+                    store.append(key, ep, compression=compression)
+                    report.written += 1
+                except EpisodeStoreError as e:  # an episode that fails validation; the rest still imports
+                    report.errors.append(f"{key}: {e}")
             if bar is not None:
                 bar.update(1)
         if bar is not None:

@@ -201,7 +201,9 @@ def oxe_stores(out: str | os.PathLike, complete_only: bool = True) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m rewind_jax.data.oxe", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m rewind_jax.data.oxe", description=__doc__.split("\n\n")[0],
+                                epilog="exit status: 0 every shard complete; 1 some shards unreadable or incomplete "
+                                       "(named in <out>/manifest.json; re-run to retry them); 2 bad arguments")
     p.add_argument("--source", nargs="+", required=True, help="folders (or shard files) holding TFDS RLDS shards")
     p.add_argument("--out", required=True, help="output folder: one episode store per shard + manifest.json")
     p.add_argument("--datasets", nargs="*", default=None,

@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterator
 import cv2
 import numpy as np
 
-from rewind_jax.data.episodes import Episode, EpisodeStore
+from rewind_jax.data.episodes import Episode, EpisodeStore, EpisodeStoreError
 from rewind_jax.data.tfrecord import TFRecordError, iter_records, parse_example
 
 STEP_INSTRUCTION_KEYS = ("steps/language_instruction", "steps/observation/natural_language_instruction")
@@ -430,8 +430,11 @@ def import_shard(path: str | os.PathLike, out_path: str | os.PathLike, *, datase
         for key, ep in iter_shard(path, dataset=dataset, keys=keys, cameras=cameras, num_frames=num_frames,
                                   min_steps=min_steps, image_size=image_size, skip_key=store.__contains__,
                                   report=report):
-            store.append(key, ep, compression=compression)
-            report.written += 1
+            try:
+                store.append(key, ep, compression=compression)
+                report.written += 1
+            except EpisodeStoreError as e:  # an episode that fails validation; the rest still imports
+                report.errors.append(f"{key}: {e}")
     if not report.unfinished:
         EpisodeStore(out_path, "a", metadata={"complete": True}).close()
     return report
