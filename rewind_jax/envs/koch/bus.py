@@ -159,8 +159,9 @@ class BusConfig:
     """Serial device; on a real rig pin it by /dev/serial/by-id/... (ttyACM order is not stable)."""
     baudrate: int = 1_000_000
     """Line rate in bit/s; the Koch runs at 1 Mbps (Baud_Rate register value 3)."""
-    timeout_s: float = 0.02
-    """Per-transaction deadline in seconds for all expected replies (KOCH.md §5: ~5 ms on hardware)."""
+    timeout_s: float = 0.01
+    """Per-transaction deadline in seconds for all expected replies (KOCH.md §5: ~5 ms of wire + USB time
+    at 1 Mbps; a missing reply costs this much of the 33 ms tick)."""
     retries: int = 0
     """Default retries per transaction (LeRobot: 0 per control tick, 5 while calibrating / disconnecting)."""
     read_poll_s: float = 0.002

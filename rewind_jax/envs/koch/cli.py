@@ -54,7 +54,7 @@ def _add_rig_args(p):
     p.add_argument("--fake-cameras", action="store_true", help="synthetic frames instead of OpenCV")
     p.add_argument("--fps", type=float, default=30.0, help="control rate, Hz")
     p.add_argument("--max-relative-target", type=float, default=None, help="per-tick goal cap, normalised units")
-    p.add_argument("--timeout-ms", type=float, default=20.0, help="per-transaction deadline, ms")
+    p.add_argument("--timeout-ms", type=float, default=10.0, help="per-transaction deadline, ms")
 
 
 def main(argv=None) -> int:
@@ -64,12 +64,12 @@ def main(argv=None) -> int:
     p = sub.add_parser("ping", help="handshake one arm (ping + model numbers)")
     p.add_argument("--port", required=True)
     p.add_argument("--kind", choices=("follower", "leader"), required=True)
-    p.add_argument("--timeout-ms", type=float, default=20.0)
+    p.add_argument("--timeout-ms", type=float, default=10.0)
     p = sub.add_parser("calibrate", help="homing + range of motion for one arm, saved as JSON")
     p.add_argument("--port", required=True)
     p.add_argument("--kind", choices=("follower", "leader"), required=True)
     p.add_argument("--out", required=True, help="calibration JSON to write")
-    p.add_argument("--timeout-ms", type=float, default=20.0)
+    p.add_argument("--timeout-ms", type=float, default=10.0)
     p = sub.add_parser("teleop", help="leaders drive followers until Ctrl-C")
     _add_rig_args(p)
     p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
