@@ -183,3 +183,16 @@ def test_simulator_cli_serves_another_process():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_bus_watchdog_trip_stops_motor_and_refuses_goals(sim, bus):
+    bus.write(2, "Torque_Enable", 1)
+    bus.write(2, "Bus_Watchdog", 5)  # 100 ms
+    time.sleep(0.3)  # silence on the bus
+    assert bus.read(2, "Bus_Watchdog") == -1
+    with pytest.raises(P.ProtocolError) as e:
+        bus.write(2, "Goal_Position", 3000)
+    assert e.value.code == 4
+    bus.write(2, "Bus_Watchdog", 0)
+    bus.write(2, "Goal_Position", 3000)
+    assert sim.chain.motor(2).target == 3000.0

@@ -9,7 +9,8 @@ undefined addresses and read-only items (7); XL430 has no 38/102; broadcast READ
 Status_Return_Level; Present = s*count + Homing_Offset (s = -1 with Drive_Mode bit0); Min/Max limits
 only in mode 3; mode changes reset gains, profile and goal PWM/current; the position count is reduced
 to one turn on mode change to 3, torque-on in mode 3, reboot and power cycle; a latched hardware error
-sets the Alert bit on every status and drops torque until REBOOT.
+sets the Alert bit on every status and drops torque until REBOOT; a Bus_Watchdog trip (no traffic for
+Bus_Watchdog x 20 ms) stops the motor, sets the register to -1 and refuses goals until it is cleared.
 
 CLI: ``python -m rewind_jax.envs.koch.simulator --arms follower leader`` prints one pty path per arm.
 """
@@ -162,6 +163,8 @@ class SimMotor:
             return 4
         if "Torque_Enable" in touched and nv("Torque_Enable") not in (0, 1):
             return 4
+        if "Goal_Position" in touched and self.get("Bus_Watchdog") == -1:
+            return 4  # goals are refused after a watchdog trip until Bus_Watchdog is cleared to 0
         if "Goal_Position" in touched:
             g = nv("Goal_Position")
             if self.get("Operating_Mode") == 3:
@@ -222,6 +225,7 @@ class SimChain:
         self.requests = 0
         self.log: list[int] = []  # instruction bytes seen (for tests)
         self.hand = None  # optional callable(chain, t): a scripted operator moving limp joints
+        self._last_rx = self._last
 
     # -- test / user API --------------------------------------------------------------------------
     def motor(self, motor_id: int) -> SimMotor:
@@ -263,6 +267,11 @@ class SimChain:
                 dt, self._last = now - self._last, now
             if self.hand is not None:
                 self.hand(self, now)
+            for m in self.motors.values():  # Bus_Watchdog: no traffic for wd * 20 ms stops the motor
+                wd = m.get("Bus_Watchdog")
+                if wd > 0 and m.get("Torque_Enable") and now - self._last_rx > wd * 0.02:
+                    m.set("Bus_Watchdog", -1)
+                    m.target = m.count
             for m in self.motors.values():
                 m.step(dt)
 
@@ -279,6 +288,7 @@ class SimChain:
                 if isinstance(pk, P.BadPacket) or pk.is_status:
                     continue  # a corrupt instruction gets no reply (its id cannot be trusted)
                 self.advance()
+                self._last_rx = self._clock()
                 self.requests += 1
                 self.log.append(pk.inst)
                 replies = self._execute(pk)
