@@ -1,0 +1,124 @@
+"""Flax DINOv2 vs transformers' PyTorch Dinov2Model / Dinov2WithRegistersModel (tiny random configs)."""
+
+import jax
+import numpy as np
+import pytest
+import torch
+
+jax.config.update("jax_default_matmul_precision", "highest")
+
+from transformers import Dinov2Config as HFDinov2Config, Dinov2Model, Dinov2WithRegistersConfig, \
+    Dinov2WithRegistersModel  # noqa: E402
+
+from rewind_jax.encoders import load_frame_encoder  # noqa: E402
+from rewind_jax.encoders.dinov2 import Dinov2, bicubic_matrix, load_dinov2, resample_position_grid  # noqa: E402
+from rewind_jax.encoders.preprocess import center_crop, crop_offsets, preprocess_frames  # noqa: E402
+
+TINY = dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=4, image_size=70, patch_size=14)
+
+
+def _randomise(model, seed):
+    # transformers' init leaves LayerNorms at 1/0, registers at 0, layerscale constant and position
+    # embeddings tiny; perturb everything so each parameter (and the interpolation) shows in the output
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            scale = 1.0 if "position_embeddings" in name or "register" in name or "cls" in name else 0.1
+            p.add_(scale * torch.randn(p.shape, generator=g))
+
+
+@pytest.fixture(scope="module", params=[0, 3], ids=["plain", "registers"])
+def checkpoint(request, tmp_path_factory):
+    reg = request.param
+    torch.manual_seed(reg)
+    if reg:
+        m = Dinov2WithRegistersModel(Dinov2WithRegistersConfig(num_register_tokens=reg, **TINY))
+    else:
+        m = Dinov2Model(HFDinov2Config(**TINY))
+    _randomise(m, reg)
+    m.eval()
+    d = tmp_path_factory.mktemp(f"dino{reg}")
+    m.save_pretrained(d)
+    cfg, params, info = load_dinov2(str(d))
+    return m, d, reg, cfg, params, info
+
+
+# (70, 70): the checkpoint grid (no resampling); (42, 84): 3x6, down- and up-sampled; (100, 73): 7x5 with
+# pixels left over that the stride-14 patching drops
+@pytest.mark.parametrize("hw", [(70, 70), (42, 84), (100, 73)])
+def test_matches_transformers(checkpoint, hw):
+    m, d, reg, cfg, params, info = checkpoint
+    assert cfg.num_register_tokens == reg and cfg.grid == 5 and cfg.antialias == bool(reg)
+    assert info["revision"].startswith("sha256:")
+    x = np.random.RandomState(hw[0]).randn(2, *hw, 3).astype(np.float32)
+    with torch.no_grad():
+        out = m(torch.from_numpy(x).permute(0, 3, 1, 2))
+    f = jax.jit(lambda p, x: (Dinov2(cfg).apply(p, x, tokens=True), Dinov2(cfg).apply(p, x),
+                              Dinov2(cfg, pooling="patch_mean").apply(p, x)))
+    tokens, cls, mean = (np.asarray(a) for a in f(params, x))
+    np.testing.assert_allclose(tokens, out.last_hidden_state.numpy(), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(cls, out.pooler_output.numpy(), atol=1e-5, rtol=0)
+    ref_mean = out.last_hidden_state[:, 1 + reg:].mean(1).numpy()
+    np.testing.assert_allclose(mean, ref_mean, atol=1e-5, rtol=0)
+
+
+def test_interpolation_mode_matters(checkpoint):
+    # the other resampling kernel must give a visibly different output, so the parity test is sensitive
+    m, d, reg, cfg, params, _ = checkpoint
+    pos = params["params"]["position_embeddings"][0, 1:]
+    for out in [(3, 6), (7, 5)]:
+        a = resample_position_grid(pos, cfg.grid, *out, antialias=cfg.antialias)
+        b = resample_position_grid(pos, cfg.grid, *out, antialias=not cfg.antialias)
+        assert np.abs(np.asarray(a - b)).max() > 1e-2
+
+
+@pytest.mark.parametrize("antialias", [False, True])
+@pytest.mark.parametrize("sizes", [(37, 16), (5, 3), (5, 8), (16, 37), (4, 4), (6, 1)])
+def test_bicubic_matrix_matches_torch(antialias, sizes):
+    i, o = sizes
+    x = torch.randn(1, 2, i, i + 1, dtype=torch.float64)
+    y = torch.nn.functional.interpolate(x, size=(o, o + 2), mode="bicubic", align_corners=False,
+                                        antialias=antialias).numpy()
+    z = np.einsum("hi,wj,cij->chw", bicubic_matrix(i, o, antialias), bicubic_matrix(i + 1, o + 2, antialias), x[0].numpy())
+    np.testing.assert_allclose(z, y[0], atol=1e-10)
+
+
+@pytest.mark.parametrize("checkpoint", [3], indirect=True, ids=["registers"])
+def test_frame_encoder_end_to_end(checkpoint):
+    # uint8 frames -> centre crop -> [-1, 1] -> CLS, same as torch on the cropped, scaled image; batching
+    # and bucket padding must not change results
+    m, d, reg, *_ = checkpoint
+    fe = load_frame_encoder("dinov2", str(d), crop=56, batch_size=4)
+    assert fe.dim == 32 and fe.name == f"dinov2-vit-d32p14{'-reg3' if reg else ''}-crop56"
+    assert fe.metadata["preprocessing"]["normalization"] == "release"
+    frames = np.random.RandomState(0).randint(0, 256, (5, 60, 80, 3)).astype(np.uint8)
+    emb = np.asarray(fe(frames))
+    assert emb.shape == (5, 32) and emb.dtype == np.float32
+    top, left = crop_offsets(60, 80, 56)
+    x = frames[:, top:top + 56, left:left + 56].astype(np.float32) / 127.5 - 1.0
+    with torch.no_grad():
+        ref = m(torch.from_numpy(x).permute(0, 3, 1, 2)).pooler_output.numpy()
+    np.testing.assert_allclose(emb, ref, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(np.asarray(fe(frames[2:3])), ref[2:3], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(np.asarray(fe(jax.numpy.asarray(frames))), emb, atol=1e-6, rtol=0)
+    bf = load_frame_encoder("dinov2", str(d), "bfloat16", crop=56)
+    e16 = np.asarray(bf(frames[:4]))
+    assert e16.dtype == np.float32 and np.abs(e16 - ref[:4]).max() < 0.1 * np.abs(ref).max()
+
+
+def test_preprocess():
+    f = np.arange(2 * 480 * 640 * 3, dtype=np.int64).reshape(2, 480, 640, 3) % 256
+    f = f.astype(np.uint8)
+    assert crop_offsets(480, 640, 224) == (128, 208)
+    c = center_crop(f, 224)
+    np.testing.assert_array_equal(c, f[:, 128:352, 208:432])
+    x = np.asarray(preprocess_frames(f, 224, "release"))
+    np.testing.assert_allclose(x, c / 127.5 - 1.0, atol=1e-6)
+    assert x.min() >= -1 and x.max() <= 1
+    y = np.asarray(preprocess_frames(f, 224, "imagenet"))
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    np.testing.assert_allclose(y, (c / 255.0 - mean) / std, atol=1e-5)
+    with pytest.raises(ValueError, match="smaller than the 224x224"):
+        preprocess_frames(f[:, :100], 224)
+    with pytest.raises(ValueError, match="uint8"):
+        preprocess_frames(f.astype(np.float32), 224)
