@@ -337,6 +337,13 @@ class MetaWorldEnv:
             a = self._policy.get_action(state)
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
+    def hold_action(self, gripper: float = 0.0) -> np.ndarray:
+        """Action that stops the hand where it is: pulls the mocap target (which leads the hand) back onto
+        the hand, with gripper effort ``gripper`` -> (4,) float32. Zero xyz would let the hand keep moving."""
+        hand = self._env.get_endeff_pos()
+        delta = (hand - self._env.data.mocap_pos[0]) / self._env.action_scale
+        return np.append(np.clip(delta, -1.0, 1.0), np.clip(gripper, -1.0, 1.0)).astype(np.float32)
+
     def render(self) -> np.ndarray:
         """The current frame, (image_size, image_size, 3) uint8; requires config.render."""
         if self._renderer is None:
