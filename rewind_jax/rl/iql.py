@@ -1,0 +1,274 @@
+"""Implicit Q-Learning (Kostrikov, Nair & Levine, ICLR 2022) with a critic ensemble, on device.
+
+One update, in the reference order:
+1. value: expectile regression of V(s) toward min over k sampled TARGET critics Q'(s, a);
+2. actor: advantage-weighted regression, weights exp(temperature * (Q'(s, a) - V_new(s))) clipped at
+   ``weight_clip``, maximising the weighted log-likelihood of dataset actions;
+3. critics: every member regresses to r + gamma * (1 - done) * V_new(s');
+4. Polyak averaging of the target critics.
+
+``update_n`` samples minibatches from a device-resident dataset inside one ``lax.scan`` of n updates.
+Datasets are dicts: obs (N, O), actions (N, A) in [-1, 1], rewards (N,), next_obs (N, O), dones (N,)
+float32 (1.0 where s' is terminal).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
+from jax.sharding import Mesh
+
+from rewind_jax import parallel
+from rewind_jax.rl import networks as nets
+
+DATA_KEYS = ("obs", "actions", "rewards", "next_obs", "dones")
+
+
+@dataclasses.dataclass(frozen=True)
+class IQLConfig:
+    """IQL hyper-parameters (defaults: the paper where it says, the release otherwise; REFERENCE.md §6)."""
+
+    expectile: float = 0.7
+    """Expectile tau of the value regression (0.5 = mean squared error, -> 1 = max over dataset actions)."""
+    temperature: float = 1.0
+    """AWR inverse temperature beta: actor weights are exp(beta * (Q - V))."""
+    weight_clip: float = 100.0
+    """Upper clip of the AWR weights."""
+    tau: float = 0.005
+    """Polyak rate of the target critics (target <- tau * online + (1 - tau) * target)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    lr: float = 1e-3
+    """Adam learning rate of actor, critics and value (paper 1e-3; the release used 1e-4)."""
+    actor_cosine_decay_steps: int | None = None
+    """If set, the actor's learning rate decays to 0 over this many steps by a cosine, as in Kostrikov's
+    code; None keeps it constant (the paper states only the rate)."""
+    batch_size: int = 256
+    """Minibatch size of ``update_n``."""
+    num_critics: int = 10
+    """Critic ensemble size N."""
+    critics_sampled: int = 2
+    """Members k drawn without replacement each step; value and actor targets use their minimum."""
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    """Hidden widths of every MLP (actor, critics, value)."""
+    activation: str = "relu"
+    """Hidden activation (see networks.ACTIVATIONS)."""
+    actor_layer_norm: bool = True
+    """LayerNorm in the actor (on, so the actor warm-starts the paper's SAC, which has LayerNorm)."""
+    critic_layer_norm: bool = True
+    """LayerNorm in the critics (on, so they warm-start the paper's SAC critics)."""
+    value_layer_norm: bool = False
+    """LayerNorm in the value network."""
+    actor_dropout_rate: float | None = None
+    """Dropout rate in the actor trunk (None = off)."""
+    critic_dropout_rate: float | None = None
+    """Dropout rate in the critic and value trunks (None = off)."""
+    action_eps: float = nets.ACTION_EPS
+    """Dataset actions are clipped into [-1 + eps, 1 - eps] before their tanh-Gaussian log-prob."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
+        checks = [
+            ("expectile", 0.0 < self.expectile < 1.0, "in (0, 1)"),
+            ("tau", 0.0 < self.tau <= 1.0, "in (0, 1]"),
+            ("gamma", 0.0 <= self.gamma <= 1.0, "in [0, 1]"),
+            ("lr", self.lr > 0, "> 0"),
+            ("batch_size", self.batch_size >= 1, ">= 1"),
+            ("num_critics", self.num_critics >= 1, ">= 1"),
+            ("critics_sampled", 1 <= self.critics_sampled <= self.num_critics, "in [1, num_critics]"),
+            ("weight_clip", self.weight_clip > 0, "> 0"),
+            ("hidden_dims", len(self.hidden_dims) >= 1 and min(self.hidden_dims) >= 1, "non-empty, positive"),
+        ]
+        for name, ok, expected in checks:
+            if not ok:
+                raise ValueError(f"IQLConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
+        nets.activation_fn(self.activation)
+
+
+class IQLState(flax.struct.PyTreeNode):
+    """Everything IQL trains; one TrainState (params + own optimizer state) per network."""
+
+    actor: TrainState
+    critic: TrainState
+    value: TrainState
+    target_critic_params: Any
+    step: jax.Array
+    config: IQLConfig = flax.struct.field(pytree_node=False)
+
+
+def actor_module(cfg: IQLConfig, act_dim: int) -> nets.TanhGaussianPolicy:
+    return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm, cfg.actor_dropout_rate)
+
+
+def critic_module(cfg: IQLConfig, num_members: int) -> nets.CriticEnsemble:
+    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, cfg.critic_dropout_rate)
+
+
+def value_module(cfg: IQLConfig) -> nets.ValueNet:
+    return nets.ValueNet(cfg.hidden_dims, cfg.activation, cfg.value_layer_norm, cfg.critic_dropout_rate)
+
+
+def create(key: jax.Array, obs_dim: int, act_dim: int, cfg: IQLConfig = IQLConfig()) -> IQLState:
+    """Fresh IQL state for observations (O = obs_dim,) and actions (A = act_dim,) in [-1, 1]."""
+    for name, v in (("obs_dim", obs_dim), ("act_dim", act_dim)):
+        if int(v) < 1:
+            raise ValueError(f"{name}: found {v}, expected >= 1")
+    k_actor, k_critic, k_value = jax.random.split(key, 3)
+    obs = jnp.zeros((1, obs_dim), jnp.float32)
+    act = jnp.zeros((1, act_dim), jnp.float32)
+    actor = actor_module(cfg, act_dim)
+    critic = critic_module(cfg, cfg.num_critics)
+    value = value_module(cfg)
+    actor_lr = (
+        optax.cosine_decay_schedule(cfg.lr, cfg.actor_cosine_decay_steps) if cfg.actor_cosine_decay_steps else cfg.lr
+    )
+    critic_params = critic.init(k_critic, obs, act)["params"]
+    return IQLState(
+        actor=TrainState.create(apply_fn=actor.apply, params=actor.init(k_actor, obs)["params"], tx=optax.adam(actor_lr)),
+        critic=TrainState.create(apply_fn=critic.apply, params=critic_params, tx=optax.adam(cfg.lr)),
+        value=TrainState.create(apply_fn=value.apply, params=value.init(k_value, obs)["params"], tx=optax.adam(cfg.lr)),
+        # a separate buffer: the state is donated, and one buffer may not be donated twice
+        target_critic_params=jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), critic_params),
+        step=jnp.zeros((), jnp.int32),
+        config=cfg,
+    )
+
+
+def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
+    """Asymmetric squared loss |expectile - 1(diff < 0)| * diff^2 (elementwise), diff = target - prediction."""
+    weight = jnp.where(diff > 0, expectile, 1.0 - expectile)
+    return weight * diff**2
+
+
+def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dict]:
+    cfg = state.config
+    k_sub, k_value, k_actor, k_critic = jax.random.split(key, 4)
+    obs, actions = batch["obs"], batch["actions"]
+
+    # Target Q from k sampled target members; shared by the value and actor steps (the target is fixed).
+    sub_params = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
+    target_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub_params}, obs, actions).min(axis=0)
+
+    def value_loss_fn(params):
+        v = state.value.apply_fn({"params": params}, obs, True, rngs={"dropout": k_value})
+        loss = expectile_loss(target_q - v, cfg.expectile).mean()
+        return loss, v
+
+    (value_loss, v), g = jax.value_and_grad(value_loss_fn, has_aux=True)(state.value.params)
+    value = state.value.apply_gradients(grads=g)
+
+    v_new = value.apply_fn({"params": value.params}, obs)
+    adv = target_q - v_new
+    weights = jnp.minimum(jnp.exp(cfg.temperature * adv), cfg.weight_clip)
+
+    def actor_loss_fn(params):
+        mean, log_std = state.actor.apply_fn({"params": params}, obs, True, rngs={"dropout": k_actor})
+        log_prob = nets.tanh_gaussian_log_prob(mean, log_std, actions, cfg.action_eps)
+        return -(weights * log_prob).mean(), log_prob
+
+    (actor_loss, log_prob), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor.params)
+    actor = state.actor.apply_gradients(grads=g)
+
+    next_v = value.apply_fn({"params": value.params}, batch["next_obs"])
+    td_target = batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * next_v
+
+    def critic_loss_fn(params):
+        q = state.critic.apply_fn({"params": params}, obs, actions, True, rngs={"dropout": k_critic})
+        # sum over members of each member's batch-mean squared TD error (as in the reference)
+        return ((q - td_target[None]) ** 2).mean(axis=1).sum(), q
+
+    (critic_loss, q), g = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic.params)
+    critic = state.critic.apply_gradients(grads=g)
+
+    target = optax.incremental_update(critic.params, state.target_critic_params, cfg.tau)
+    metrics = {
+        "value_loss": value_loss,
+        "actor_loss": actor_loss,
+        "critic_loss": critic_loss / cfg.num_critics,
+        "q_mean": q.mean(),
+        "v_mean": v.mean(),
+        "adv_mean": adv.mean(),
+        "awr_weight_mean": weights.mean(),
+        "log_prob_mean": log_prob.mean(),
+    }
+    new_state = state.replace(actor=actor, critic=critic, value=value, target_critic_params=target, step=state.step + 1)
+    return new_state, metrics
+
+
+update = jax.jit(_update, donate_argnums=0)
+update.__doc__ = """One IQL update: (state, key, batch) -> (state, metrics). batch: dict of DATA_KEYS with a
+leading batch axis B. Jitted; ``state`` is donated. Metrics are scalars (losses in squared return units)."""
+
+
+def validate_dataset(data: dict) -> int:
+    """Check the dataset dict's keys, shapes and dtypes; return N."""
+    missing = [k for k in DATA_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"dataset: missing keys {missing}, expected {list(DATA_KEYS)}")
+    n = data["obs"].shape[0]
+    expected = {
+        "obs": (n, None),
+        "actions": (n, None),
+        "rewards": (n,),
+        "next_obs": (n, data["obs"].shape[1] if data["obs"].ndim == 2 else None),
+        "dones": (n,),
+    }
+    for k, shape in expected.items():
+        got = tuple(data[k].shape)
+        if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
+            raise ValueError(f"dataset[{k!r}]: found shape {got}, expected {shape} (None = any)")
+        if data[k].dtype != jnp.float32:
+            raise ValueError(f"dataset[{k!r}]: found dtype {data[k].dtype}, expected float32")
+    return n
+
+
+def sample_batch(key: jax.Array, data: dict, batch_size: int) -> dict:
+    """Uniform minibatch (with replacement) of ``batch_size`` rows from a dataset dict."""
+    n = data["obs"].shape[0]
+    idx = jax.random.randint(key, (batch_size,), 0, n)
+    return {k: data[k][idx] for k in DATA_KEYS}
+
+
+@functools.partial(jax.jit, static_argnames=("n", "mesh"), donate_argnums=0)
+def _update_n(state: IQLState, key: jax.Array, data: dict, n: int, mesh: Mesh | None):
+    def body(state, k):
+        k_batch, k_update = jax.random.split(k)
+        batch = sample_batch(k_batch, data, state.config.batch_size)
+        if mesh is not None:
+            batch = jax.lax.with_sharding_constraint(batch, parallel.batch_sharding(mesh))
+        return _update(state, k_update, batch)
+
+    return jax.lax.scan(body, state, jax.random.split(key, n))
+
+
+def update_n(state: IQLState, key: jax.Array, data: dict, n: int, mesh: Mesh | None = None) -> tuple[IQLState, dict]:
+    """Run ``n`` IQL updates in one compiled call (a ``lax.scan``); ``state`` is donated.
+
+    Step i uses ``k_batch, k_update = split(split(key, n)[i])``: the minibatch is
+    ``sample_batch(k_batch, data, cfg.batch_size)`` and the update ``update(state, k_update, batch)``.
+    ``data`` is a device-resident dataset dict (see module docstring). With a ``mesh``, the state and
+    the dataset are replicated over it and each minibatch is sharded over its 'data' axis.
+    Returns (state, metrics) with every metric stacked over the n steps, shape (n,).
+    """
+    validate_dataset(data)
+    if int(n) < 1:
+        raise ValueError(f"n: found {n}, expected >= 1")
+    if mesh is not None:
+        size = mesh.devices.size
+        if state.config.batch_size % size:
+            raise ValueError(f"IQLConfig.batch_size: found {state.config.batch_size}, expected a multiple of the mesh size {size}")
+        state = parallel.replicate(mesh, state)
+        data = parallel.replicate(mesh, data)
+        key = parallel.replicate(mesh, key)
+    return _update_n(state, key, data, int(n), mesh)
+
+
+sample_actions = nets.sample_actions
+deterministic_actions = nets.deterministic_actions

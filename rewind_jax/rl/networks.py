@@ -1,0 +1,211 @@
+"""Networks shared by IQL and SAC: MLP trunk, critic ensemble, value net, tanh-Gaussian policy.
+
+The policy is one module for both algorithms, so an IQL actor's parameter tree loads into SAC unchanged.
+The critic ensemble is a single critic vmapped over a leading member axis of every parameter (split
+params), so `subsample_members` can pick k of N members by indexing that axis.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "relu": nn.relu,
+    "gelu": nn.gelu,
+    "tanh": jnp.tanh,
+    "elu": nn.elu,
+    "silu": nn.silu,
+    "swish": nn.swish,
+    "leaky_relu": nn.leaky_relu,
+}
+
+# Policy log-std bounds (state-dependent log-std is clipped into this range).
+LOG_STD_MIN = -5.0
+LOG_STD_MAX = 2.0
+# Dataset actions are clipped into [-1 + eps, 1 - eps] before atanh so log-probs of saturated actions stay finite.
+ACTION_EPS = 1e-4
+
+
+def activation_fn(name: str) -> Callable[[jax.Array], jax.Array]:
+    """Look up an activation by name (one of ``ACTIVATIONS``)."""
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation: found {name!r}, expected one of {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    """Dense -> [Dropout] -> [LayerNorm] -> activation, per hidden layer.
+
+    Input (..., D) -> output (..., hidden_dims[-1]) (activated when ``activate_final``).
+    """
+
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    activation: str = "relu"
+    layer_norm: bool = False
+    dropout_rate: float | None = None
+    activate_final: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array, training: bool = False) -> jax.Array:
+        act = activation_fn(self.activation)
+        n = len(self.hidden_dims)
+        for i, width in enumerate(self.hidden_dims):
+            x = nn.Dense(width, kernel_init=nn.initializers.xavier_uniform(), name=f"dense_{i}")(x)
+            if i + 1 < n or self.activate_final:
+                if self.dropout_rate:
+                    x = nn.Dropout(self.dropout_rate)(x, deterministic=not training)
+                if self.layer_norm:
+                    x = nn.LayerNorm(name=f"norm_{i}")(x)
+                x = act(x)
+        return x
+
+
+class Critic(nn.Module):
+    """Q(s, a): obs (..., O), action (..., A) -> (...)."""
+
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    activation: str = "relu"
+    layer_norm: bool = False
+    dropout_rate: float | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, training: bool = False) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="trunk")(x, training)
+        return nn.Dense(1, kernel_init=nn.initializers.xavier_uniform(), name="head")(x)[..., 0]
+
+
+class CriticEnsemble(nn.Module):
+    """``num_members`` independent critics as one vmapped member.
+
+    obs (B, O), action (B, A) -> Q (num_members, B). Every parameter leaf has a leading
+    ``num_members`` axis under ``params['members']``.
+    """
+
+    num_members: int = 10
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    activation: str = "relu"
+    layer_norm: bool = False
+    dropout_rate: float | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array, training: bool = False) -> jax.Array:
+        members = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True, "dropout": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_members,
+        )
+        return members(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="members")(
+            obs, action, training
+        )
+
+
+def subsample_members(key: jax.Array, params, num_members: int, k: int):
+    """Pick ``k`` of ``num_members`` ensemble members uniformly WITHOUT replacement.
+
+    ``params`` is a CriticEnsemble parameter tree (leading member axis on every leaf); the result is
+    the same tree with a leading axis of ``k``, to apply with ``CriticEnsemble(num_members=k)``.
+    """
+    if not 1 <= k <= num_members:
+        raise ValueError(f"critics_sampled: found {k}, expected 1 <= k <= num_critics ({num_members})")
+    idx = jax.random.choice(key, num_members, (k,), replace=False)
+    return jax.tree_util.tree_map(lambda p: p[idx], params)
+
+
+class ValueNet(nn.Module):
+    """V(s): obs (..., O) -> (...)."""
+
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    activation: str = "relu"
+    layer_norm: bool = False
+    dropout_rate: float | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, training: bool = False) -> jax.Array:
+        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="trunk")(obs, training)
+        return nn.Dense(1, kernel_init=nn.initializers.xavier_uniform(), name="head")(x)[..., 0]
+
+
+class TanhGaussianPolicy(nn.Module):
+    """pi(a | s) = tanh(u), u ~ N(mean(s), exp(log_std(s))^2), independent per action dimension.
+
+    The log-std is STATE-DEPENDENT (its own linear head on the trunk) and clipped into
+    [LOG_STD_MIN, LOG_STD_MAX] = [-5, 2]. obs (..., O) -> (mean, log_std), each (..., act_dim), in
+    pre-tanh units. The deterministic action is tanh(mean). Actions live in [-1, 1].
+    """
+
+    act_dim: int
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    activation: str = "relu"
+    layer_norm: bool = False
+    dropout_rate: float | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, training: bool = False) -> tuple[jax.Array, jax.Array]:
+        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="trunk")(obs, training)
+        mean = nn.Dense(self.act_dim, kernel_init=nn.initializers.xavier_uniform(), name="mean")(x)
+        log_std = nn.Dense(self.act_dim, kernel_init=nn.initializers.xavier_uniform(), name="log_std")(x)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def _gaussian_log_prob(u: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    z = (u - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2.0 * math.pi), axis=-1)
+
+
+def _tanh_log_det(u: jax.Array) -> jax.Array:
+    # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u|
+    return jnp.sum(2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+
+
+def tanh_gaussian_log_prob(
+    mean: jax.Array, log_std: jax.Array, action: jax.Array, eps: float = ACTION_EPS
+) -> jax.Array:
+    """log pi(action) for actions (..., A) in [-1, 1]; returns (...), in nats.
+
+    Includes the tanh Jacobian: log pi(a) = log N(atanh a; mean, std) - sum log(1 - a^2).
+    Actions are clipped into [-1 + eps, 1 - eps] first so saturated dataset actions stay finite.
+    """
+    u = jnp.arctanh(jnp.clip(action, -1.0 + eps, 1.0 - eps))
+    return _gaussian_log_prob(u, mean, log_std) - _tanh_log_det(u)
+
+
+def sample_tanh_gaussian(key: jax.Array, mean: jax.Array, log_std: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Reparameterised sample: returns (action (..., A) in (-1, 1), log_prob (...)).
+
+    The log-prob is computed from the pre-tanh sample, so it is exact even where tanh saturates.
+    """
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+    return jnp.tanh(u), _gaussian_log_prob(u, mean, log_std) - _tanh_log_det(u)
+
+
+def gaussian_kl(mean_p: jax.Array, log_std_p: jax.Array, mean_q: jax.Array, log_std_q: jax.Array) -> jax.Array:
+    """KL(p || q) of diagonal Gaussians, summed over the last axis; (..., A) -> (...), in nats.
+
+    tanh is a bijection, so this is also the exact KL between the two tanh-squashed policies.
+    """
+    var_ratio = jnp.exp(2.0 * (log_std_p - log_std_q))
+    mahal = ((mean_p - mean_q) * jnp.exp(-log_std_q)) ** 2
+    return jnp.sum(0.5 * (var_ratio + mahal - 1.0) - (log_std_p - log_std_q), axis=-1)
+
+
+@jax.jit
+def sample_actions(actor, key: jax.Array, obs: jax.Array) -> jax.Array:
+    """Stochastic actions (B, A) in (-1, 1) from an actor TrainState (IQL or SAC ``state.actor``)."""
+    mean, log_std = actor.apply_fn({"params": actor.params}, obs)
+    return sample_tanh_gaussian(key, mean, log_std)[0]
+
+
+@jax.jit
+def deterministic_actions(actor, obs: jax.Array) -> jax.Array:
+    """Deterministic actions tanh(mean(obs)), (B, A), from an actor TrainState."""
+    mean, _ = actor.apply_fn({"params": actor.params}, obs)
+    return jnp.tanh(mean)
