@@ -1,0 +1,173 @@
+"""DINOv2-B/14 throughput at 224 px: our Flax encoder vs transformers' PyTorch Dinov2Model, same device.
+
+    python bench/encoders.py                 # batches 1..256, float32 and bfloat16
+    python bench/encoders.py --quick         # a short CPU run
+    python bench/encoders.py --out PATH      # default bench/out/encoders.json
+
+Both models hold the same random ViT-B/14 weights (a transformers model with random init, saved and loaded
+through our loader; no download). Inputs are already-normalised (B, 224, 224, 3) arrays resident on the
+device, so this times the network alone. float32 matmul precision is the same for both ("highest" by
+default: true fp32; "tf32" lets both use TensorFloat-32). FLOP utilisation = analytic FLOPs / time / the
+device's dense peak for that precision (None where the peak is unknown, e.g. CPUs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+# dense peak FLOP/s by device kind and precision (NVIDIA datasheets, SXM parts, no sparsity)
+PEAKS = {
+    "NVIDIA H100 80GB HBM3": {"bfloat16": 989.4e12, "tf32": 494.7e12, "float32": 66.9e12},
+    "NVIDIA H200": {"bfloat16": 989.4e12, "tf32": 494.7e12, "float32": 66.9e12},
+    "NVIDIA H100 PCIe": {"bfloat16": 756.5e12, "tf32": 378.0e12, "float32": 51.2e12},
+}
+
+
+def vit_flops(d=768, layers=12, patch=14, size=224, mlp=4) -> float:
+    """Multiply-adds x2 of one ViT forward on one image (matmuls and attention; norms ignored)."""
+    n = (size // patch) ** 2 + 1
+    per_layer = 2 * n * d * 3 * d + 2 * 2 * n * n * d + 2 * n * d * d + 2 * 2 * n * d * mlp * d
+    return float(2 * (n - 1) * patch * patch * 3 * d + layers * per_layer)
+
+
+def _timeit(fn, sync, min_time: float, min_iters: int) -> float:
+    sync(fn())  # warm-up (compile / autotune)
+    sync(fn())
+    n, t0 = 0, time.perf_counter()
+    while True:
+        out = fn()
+        n += 1
+        if n >= min_iters and time.perf_counter() - t0 >= min_time:
+            break
+    sync(out)  # calls are queued asynchronously; wait for the last one
+    return (time.perf_counter() - t0) / n
+
+
+def _peak(kind: str, dtype: str, f32: str):
+    key = dtype if dtype == "bfloat16" else ("tf32" if f32 == "tf32" else "float32")
+    for k, v in PEAKS.items():
+        if kind.startswith(k):
+            return v[key]
+    return None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="bench/out/encoders.json")
+    ap.add_argument("--quick", action="store_true", help="batches 1, 2; short timing (CPU smoke run)")
+    ap.add_argument("--batches", default="1,2,4,8,16,32,64,128,256")
+    ap.add_argument("--dtypes", default="float32,bfloat16")
+    ap.add_argument("--f32-precision", choices=["highest", "tf32"], default="highest")
+    ap.add_argument("--min-time", type=float, default=1.0, help="seconds of timed calls per point")
+    ap.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
+    ap.add_argument("--torch-compile", action="store_true", help="also time torch.compile(model)")
+    a = ap.parse_args(argv)
+    batches = [1, 2] if a.quick else [int(b) for b in a.batches.split(",")]
+    min_time, min_iters = (0.0, 1) if a.quick else (a.min_time, 3)
+
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_default_matmul_precision", "highest" if a.f32_precision == "highest" else "tensorfloat32")
+    from rewind_jax.encoders.dinov2 import Dinov2, load_dinov2
+
+    dev = jax.devices()[0]
+    record = {"device_kind": dev.device_kind, "platform": dev.platform, "cpu_count": os.cpu_count(),
+              "python": platform.python_version(), "jax": jax.__version__, "f32_precision": a.f32_precision,
+              "model": "dinov2-vitb14 (random init)", "image_size": 224, "input": "normalised, on device",
+              "flops_per_image": vit_flops(), "quick": a.quick, "results": []}
+
+    torch = None
+    if not a.no_torch:
+        try:
+            import torch
+        except ImportError:
+            print("torch not installed: timing ours only", file=sys.stderr)
+    from transformers import Dinov2Config, Dinov2Model
+
+    tdev = "cuda" if (torch is not None and torch.cuda.is_available()) else "cpu"
+    with tempfile.TemporaryDirectory() as d:
+        import torch as _t
+
+        _t.manual_seed(0)
+        ref = Dinov2Model(Dinov2Config()).eval()  # ViT-B/14, 518-px position grid like facebook/dinov2-base
+        ref.save_pretrained(d)
+        cfg, params, _ = load_dinov2(d)
+    if torch is not None:
+        record["torch"] = torch.__version__
+        record["torch_device"] = torch.cuda.get_device_name(0) if tdev == "cuda" else "cpu"
+        torch.set_float32_matmul_precision("highest" if a.f32_precision == "highest" else "high")
+        record["torch_attn_implementation"] = ref.config._attn_implementation
+    params = jax.device_put(params)
+
+    # one parity point so the timed models are known to compute the same thing
+    x0 = np.random.default_rng(0).uniform(-1, 1, (2, 224, 224, 3)).astype(np.float32)
+    ours0 = np.asarray(jax.jit(Dinov2(cfg).apply)(params, x0))
+    with _t.no_grad():
+        ref0 = ref(_t.from_numpy(x0).permute(0, 3, 1, 2)).pooler_output.numpy()
+    record["parity_max_abs_diff_f32_cpu_ref"] = float(np.abs(ours0 - ref0).max())
+
+    for dtype in a.dtypes.split(","):
+        jdt = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[dtype]
+        model = Dinov2(cfg, dtype=jdt)
+        fwd = jax.jit(model.apply)
+        tmodel = None
+        if torch is not None:
+            tmodel = ref.to(tdev).to({"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype])
+            runners = [("torch", tmodel)]
+            if a.torch_compile:
+                runners.append(("torch_compile", torch.compile(tmodel)))
+        for b in batches:
+            x = jax.device_put(jnp.asarray(np.random.default_rng(b).uniform(-1, 1, (b, 224, 224, 3)), jdt))
+            row = {"dtype": dtype, "batch": b}
+            try:
+                t = _timeit(lambda: fwd(params, x), jax.block_until_ready,
+                            min_time, min_iters)
+                _fill(row, "jax", t, b, record, dtype, a.f32_precision, dev.device_kind)
+            except Exception as e:  # e.g. out of memory at the largest batches
+                row["jax_error"] = repr(e)[:300]
+            if tmodel is not None:
+                tx = torch.from_numpy(np.array(x.astype(jnp.float32))).permute(0, 3, 1, 2).contiguous()
+                tx = tx.to(tdev).to(next(tmodel.parameters()).dtype)
+                sync = (lambda out: torch.cuda.synchronize()) if tdev == "cuda" else (lambda out: None)
+                for name, m in runners:
+                    try:
+                        with torch.inference_mode():
+                            t = _timeit(lambda: m(pixel_values=tx), sync, min_time, min_iters)
+                        kind = torch.cuda.get_device_name(0) if tdev == "cuda" else dev.device_kind
+                        _fill(row, name, t, b, record, dtype, a.f32_precision, kind)
+                    except Exception as e:
+                        row[f"{name}_error"] = repr(e)[:300]
+            if "jax_images_per_s" in row and "torch_images_per_s" in row:
+                row["jax_over_torch"] = row["jax_images_per_s"] / row["torch_images_per_s"]
+            record["results"].append(row)
+            print(json.dumps(row), flush=True)
+        if tmodel is not None:
+            ref = tmodel.to(torch.float32).cpu()
+
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+        json.dump(record, f, indent=2)
+    print(f"wrote {a.out}")
+    return record
+
+
+def _fill(row, name, t, b, record, dtype, f32, kind):
+    ips = b / t
+    row[f"{name}_s_per_batch"] = t
+    row[f"{name}_images_per_s"] = ips
+    row[f"{name}_tflops"] = ips * record["flops_per_image"] / 1e12
+    peak = _peak(kind, dtype, f32)
+    row[f"{name}_flop_utilisation"] = (ips * record["flops_per_image"] / peak) if peak else None
+
+
+if __name__ == "__main__":
+    main()
