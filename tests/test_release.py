@@ -389,3 +389,14 @@ def test_bad_files_give_named_errors(tmp_path):
                   "group 'reach'", "dataset 'minilm_lang_embedding_1'", "NaN", name="naninstr.h5")
     _expect_error(tmp_path, {"reach": {"minilm_lang_embedding": ok_instr, "0": ok_traj[0]}},
                   "group 'reach'", "dataset '0'", "shape (768,)", name="onedim.h5")
+
+
+def test_bare_and_prefixed_state_dicts_load_the_same(tmp_path):
+    m = torch_model(SMALL, seed=8)
+    args = argparse.Namespace(max_length=SMALL.num_frames, num_heads=SMALL.num_heads)
+    save_release(m, tmp_path / "full.pth", args)
+    torch.save({f"module.{k}": v for k, v in m.state_dict().items()}, tmp_path / "bare.pth")  # DataParallel
+    ref, _, _ = load_release_checkpoint(tmp_path / "full.pth")
+    got, cfg, info = load_release_checkpoint(tmp_path / "bare.pth", SMALL)  # no args: cfg gives the heads
+    assert cfg == SMALL and info["epoch"] is None and not info["has_optimizer_state"]
+    jax.tree_util.tree_map(np.testing.assert_array_equal, ref, got)
