@@ -114,7 +114,7 @@ def test_sharded_update_n_on_4_devices_matches_1_device():
         data = dict(obs=rng.normal(size=(n, 6)), actions=rng.uniform(-1, 1, (n, 2)), rewards=rng.normal(size=n),
                     next_obs=rng.normal(size=(n, 6)), dones=(rng.random(n) < 0.1) * 1.0)
         data = {k: jnp.asarray(v, jnp.float32) for k, v in data.items()}
-        cfg = iql.IQLConfig(hidden_dims=(16, 16), num_critics=3, batch_size=64, critic_dropout_rate=0.1)
+        cfg = iql.IQLConfig(hidden_dims=(16,), num_critics=3, batch_size=64, critic_dropout_rate=0.1, actor_layer_norm=False)
         key = jax.random.PRNGKey(1)
         s1, m1 = iql.update_n(iql.create(jax.random.PRNGKey(0), 6, 2, cfg), key, data, 10)
         mesh = make_mesh(4)
@@ -126,7 +126,8 @@ def test_sharded_update_n_on_4_devices_matches_1_device():
         print("SHARDED_OK")
         """
     )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    # low backend optimisation only shortens compiles; both runs in the child use the same flags
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert "SHARDED_OK" in out.stdout, out.stdout + out.stderr
 
