@@ -1,0 +1,256 @@
+"""eval.py end to end: a tiny trained reward run, stores on disk, the three subcommands."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import types
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from rewind_jax.data.clips import ClipSamplerConfig
+from rewind_jax.data.store import TrajectoryStore
+from rewind_jax.data.synthetic import synthetic_store
+from rewind_jax.reward.model import RewardModelConfig, prefix_rewards
+from rewind_jax.reward.trainer import RewardTrainConfig, train_reward
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import eval as eval_cli  # noqa: E402  (the repo-root script)
+
+SYN = dict(frame_dim=8, text_dim=4, num_tasks=3, demos_per_task=2, min_length=5, max_length=12)
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+POLICY_MSG = "policy checkpoints come from train.py --phase offline/online, not built yet"
+
+
+def rollouts_from(store: TrajectoryStore) -> TrajectoryStore:
+    """Per task: a success (a whole demo), a near-success (70% of it, then holding still) and a failure
+    (25%, then holding still), all as long as the demo."""
+    trajs, tasks, outs = [], [], []
+    for j, name in enumerate(store.task_names):
+        demo = store.trajectory(int(store.trajectories_of(j)[0]))
+        L = len(demo)
+        for outcome, frac in (("failure", 0.25), ("near-success", 0.7), ("success", 1.0)):
+            n = max(1, int(frac * L))
+            trajs.append(np.concatenate([demo[:n], np.repeat(demo[n - 1:n], L - n, 0)]))
+            tasks.append(name), outs.append(outcome)
+    return TrajectoryStore.build(trajs, tasks, {n: store.task_instructions(n) for n in store.task_names},
+                                 outcomes=outs, task_order=store.task_names, metadata=dict(store.metadata))
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evalcli")
+    train = synthetic_store(**SYN)
+    held = synthetic_store(**SYN, demo_seed=777)
+    model_cfg = RewardModelConfig(frame_dim=8, text_dim=4, d_model=16, num_heads=2, num_layers=1, ff_dim=32,
+                                  head_dim=8)
+    run = str(root / "run")
+    train_reward(model_cfg, ClipSamplerConfig(batch_size=16),
+                 RewardTrainConfig(steps=4, eval_every=2, log_every=2, steps_per_call=2), train, run,
+                 progress=False)  # no eval_store: one compile fewer; --which best then falls back to last
+    data = root / "data"
+    train.save(data / "train_demos.emb.h5")
+    held.save(data / "eval_demos.emb.h5")
+    rollouts_from(held).save(data / "eval_rollouts.emb.h5")
+    bad = synthetic_store(**{**SYN, "frame_dim": 6})
+    bad.save(root / "bad.emb.h5")
+    return {"root": root, "run": run, "data": str(data), "bad": str(root / "bad.emb.h5")}
+
+
+def finite_numbers(obj, path=""):
+    """(path, value) of every number in a JSON tree; the caller checks they are finite."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from finite_numbers(v, f"{path}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from finite_numbers(v, f"{path}[{i}]")
+    elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        yield path, obj
+
+
+def check_png(path):
+    with open(path, "rb") as f:
+        assert f.read(8) == PNG_MAGIC, path
+    img = iio.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 50 and img.shape[1] > 50 and img.shape[2] in (3, 4), (path, img.shape)
+
+
+def test_reward_folder_both_splits_one_compile(setup, tmp_path, capsys):
+    out = str(tmp_path / "ev")
+    before = prefix_rewards._cache_size()
+    res = eval_cli.main(["reward", "--ckpt", setup["run"], "--data", setup["data"], "--out", out,
+                         "--which", "last", "--chunk-size", "16"])
+    # Both splits (P=39 and P=30 pairs, T padded to 16) go through one (16, 16, 8) shape: one compile.
+    assert prefix_rewards._cache_size() - before == 1
+    printed = capsys.readouterr().out
+    assert "(a) demo reward alignment" in printed and "eval (3 tasks)" in printed and "train (3 tasks)" in printed
+
+    with open(os.path.join(out, "metrics.json")) as f:
+        m = json.load(f)
+    assert m["schema"] == eval_cli.METRICS_SCHEMA
+    assert m["checkpoint"] == {"run_dir": setup["run"], "which": "last"}
+    assert m["data"]["eval"] == {"demos": os.path.join(setup["data"], "eval_demos.emb.h5"),
+                                 "rollouts": os.path.join(setup["data"], "eval_rollouts.emb.h5")}
+    assert m["data"]["train"]["demos"].endswith("train_demos.emb.h5")
+    assert set(m["splits"]) == {"eval", "train"}
+    ev, tr = m["splits"]["eval"], m["splits"]["train"]
+    for split in (ev, tr):
+        assert {"schema", "tasks", "n_demos", "demo_alignment", "confusion", "rollout_ranking",
+                "input_robustness", "settings"} <= set(split)
+        assert "reward_curves" not in split
+        assert split["n_demos"] == 6 and len(split["confusion"]["matrix"]) == 3
+        assert split["input_robustness"] is not None
+        assert split["settings"]["chunk_size"] == 16
+    assert ev["rollout_ranking"] is not None and tr["rollout_ranking"] is None  # train demos only
+    assert ev["settings"]["pairs"] == 6 * 3 + 6 * 2 + 9 and ev["settings"]["reward_calls"] == 3
+    for name, v in [*finite_numbers(ev["demo_alignment"]), *finite_numbers(ev["confusion"]),
+                    *finite_numbers(ev["rollout_ranking"]), *finite_numbers(ev["input_robustness"]),
+                    *finite_numbers(tr["demo_alignment"])]:
+        assert math.isfinite(v), name
+    assert -1 <= ev["rollout_ranking"]["order_spearman"] <= 1
+
+    with open(os.path.join(out, "reward_curves.json")) as f:
+        curves = json.load(f)
+    assert len(curves["eval"]["demo"]) == 6 and len(curves["eval"]["rollout"]) == 9
+    assert {c["outcome"] for c in curves["eval"]["rollout"]} == {"failure", "near-success", "success"}
+    figs = res["files"]["figures"]
+    assert sorted(os.path.basename(p) for p in figs) == sorted(
+        ["eval_confusion.png", "eval_demo_reward_curves.png", "eval_rollout_reward_curves.png",
+         "train_confusion.png", "train_demo_reward_curves.png"])
+    for p in figs:
+        check_png(p)
+
+
+def test_reward_command_line_default_out(setup):
+    """The real command line, files given one by one, output in the run folder."""
+    d = setup["data"]
+    proc = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "eval.py"), "reward", "--ckpt", setup["run"],
+         "--data", os.path.join(d, "eval_demos.emb.h5"), "--rollouts", os.path.join(d, "eval_rollouts.emb.h5")],
+        capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "rew. order rho" in proc.stdout
+    out = os.path.join(setup["run"], "eval")
+    with open(os.path.join(out, "metrics.json")) as f:
+        m = json.load(f)
+    assert list(m["splits"]) == ["eval"] and m["checkpoint"]["which"] == "best"
+    assert m["splits"]["eval"]["rollout_ranking"]["order_spearman"] is not None
+    for p in ("eval_confusion.png", "eval_demo_reward_curves.png", "eval_rollout_reward_curves.png"):
+        check_png(os.path.join(out, p))
+
+
+def test_reward_dims_mismatch_and_bad_inputs(setup, tmp_path):
+    with pytest.raises(eval_cli.EvalError, match=r"--data .*bad\.emb\.h5.*frame_dim=6.*expects frame_dim=8"):
+        eval_cli.main(["reward", "--ckpt", setup["run"], "--data", setup["bad"], "--out", str(tmp_path)])
+    with pytest.raises(eval_cli.EvalError, match=r"--rollouts .*frame_dim=6"):
+        eval_cli.main(["reward", "--ckpt", setup["run"], "--data", os.path.join(setup["data"], "eval_demos.emb.h5"),
+                       "--rollouts", setup["bad"], "--out", str(tmp_path)])
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    (raw / "eval_demos.h5").write_bytes(b"")
+    with pytest.raises(eval_cli.EvalError, match=r"without eval_demos\.emb\.h5.*rewind_jax\.encoders\.encode"):
+        eval_cli.main(["reward", "--ckpt", setup["run"], "--data", str(raw)])
+    assert os.listdir(raw) == ["eval_demos.h5"]  # nothing written beside the raw file
+    with pytest.raises(SystemExit):  # tyro rejects a bad choice
+        eval_cli.main(["reward", "--ckpt", setup["run"], "--data", setup["data"], "--which", "first"])
+
+
+def test_cli_prints_user_errors_without_traceback(setup, capsys):
+    assert eval_cli.cli(["reward", "--ckpt", setup["run"], "--data", setup["bad"]]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("eval.py: error: --data ") and "frame_dim=6" in err and "Traceback" not in err
+    assert eval_cli.cli(["reward", "--ckpt", str(setup["root"] / "nope"), "--data", setup["data"]]) == 2
+    assert "no config.json" in capsys.readouterr().err
+    if eval_cli._policy_evaluator() is None:
+        assert eval_cli.cli(["policy", "--ckpt", setup["run"], "--task", "window-close"]) == 2
+        assert POLICY_MSG in capsys.readouterr().err
+
+
+def test_cli_reraises_bugs(monkeypatch):
+    def broken(argv):
+        raise RuntimeError("a bug")
+    monkeypatch.setattr(eval_cli, "main", broken)
+    with pytest.raises(RuntimeError, match="a bug"):  # a bug keeps its traceback
+        eval_cli.cli(["curves", "--runs", "x"])
+
+
+def write_run(folder, task, seed, points, extra=()):
+    os.makedirs(folder)
+    with open(os.path.join(folder, "metrics.jsonl"), "w") as f:
+        f.write(json.dumps({"step": 1, "phase": "reward", "train/loss": 0.3}) + "\n")
+        for step, s in points:
+            f.write(json.dumps({"step": step, "phase": "online", "env_step": step, "eval/success": s,
+                                "task": task, "seed": seed}) + "\n")
+        for line in extra:
+            f.write(line + "\n")
+
+
+def test_curves(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    write_run(runs / "a0", "door-open", 0, [(100, 0.0), (200, 0.5), (300, 1.0)])
+    write_run(runs / "a1", "door-open", 1, [(100, 0.0), (200, 0.25), (300, 0.75)])
+    write_run(runs / "b0", "reach", 0, [(100, 0.5), (250, 1.0), (300, 1.0)])
+    args = ["curves", "--runs", str(runs / "a0"), str(runs / "a1"), str(runs / "b0"), "--reps", "200"]
+    res = eval_cli.main(args)
+    printed = capsys.readouterr().out
+    out = runs / "curves"  # default: the runs' common parent
+    assert res["files"] == {"metrics": str(out / "metrics.json"), "figure": str(out / "learning_curves.png")}
+    with open(out / "metrics.json") as f:
+        m = json.load(f)
+    assert m["final"]["env_step"] == 300
+    assert m["final"]["per_task_mean"] == {"door-open": 0.875, "reach": 1.0}
+    assert m["aggregate"]["n_runs"] == 3 and m["settings"]["reps"] == 200
+    assert m["per_task"]["door-open"]["steps"] == [100, 200, 250, 300]
+    assert "success at env step 300" in printed and "IQM" in printed and "(3 runs)" in printed
+    check_png(out / "learning_curves.png")
+
+    one = eval_cli.main(["curves", "--runs", str(runs / "b0"), "--out", str(tmp_path / "o"), "--reps", "50"])
+    assert one["final"]["per_task_mean"] == {"reach": 1.0}
+    assert eval_cli.default_curves_out([str(runs / "b0")]) == str(runs / "b0" / "curves")
+
+    with pytest.raises(eval_cli.EvalError, match="not folders"):
+        eval_cli.main(["curves", "--runs", str(tmp_path / "nope")])
+    write_run(runs / "bad", "reach", 2, [], extra=['{"phase": "online", "eval/success": 0.5, "task": "reach"}'])
+    with pytest.raises(ValueError, match=r"lacks field\(s\) \['env_step', 'seed'\]"):
+        eval_cli.main(["curves", "--runs", str(runs / "bad"), "--reps", "10"])
+
+
+def test_policy_not_built_then_forwarded(tmp_path, monkeypatch, capsys):
+    argv = ["policy", "--ckpt", str(tmp_path / "o1"), "--task", "window-close", "--episodes", "3", "--video"]
+    a = eval_cli.parse(argv)
+    assert a == eval_cli.PolicyArgs(ckpt=str(tmp_path / "o1"), task="window-close", episodes=3, video=True)
+    if eval_cli._policy_evaluator() is None:
+        with pytest.raises(eval_cli.EvalError, match=POLICY_MSG):
+            eval_cli.main(argv)
+
+    calls = []
+
+    def evaluate_policy(run_dir, task, episodes, *, which, seed, video, out_dir):
+        calls.append((run_dir, task, episodes, which, seed, video, out_dir))
+        return {"success_rate": 0.5, "mean_length": 120.0, "episodes": episodes}
+
+    fake = types.ModuleType("rewind_jax.eval.policy_eval")
+    fake.evaluate_policy = evaluate_policy
+    monkeypatch.setitem(sys.modules, "rewind_jax.eval.policy_eval", fake)
+    res = eval_cli.main(argv)
+    out = str(tmp_path / "o1" / "eval" / "window-close")
+    assert calls == [(str(tmp_path / "o1"), "window-close", 3, "best", 0, True, out)]
+    with open(os.path.join(out, "metrics.json")) as f:
+        assert json.load(f) == {"success_rate": 0.5, "mean_length": 120.0, "episodes": 3}
+    assert res["files"]["metrics"] == os.path.join(out, "metrics.json")
+    assert "success_rate" in capsys.readouterr().out
+    with pytest.raises(eval_cli.EvalError, match="--episodes: expected at least 1"):
+        eval_cli.main(["policy", "--ckpt", "x", "--task", "t", "--episodes", "0"])
+
+
+def test_help_lists_subcommands(capsys):
+    with pytest.raises(SystemExit) as e:
+        eval_cli.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert all(s in text for s in ("reward", "curves", "policy"))
