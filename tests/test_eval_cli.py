@@ -85,8 +85,9 @@ def test_reward_folder_both_splits_one_compile(setup, tmp_path, capsys):
     before = prefix_rewards._cache_size()
     res = eval_cli.main(["reward", "--ckpt", setup["run"], "--data", setup["data"], "--out", out,
                          "--which", "last", "--chunk-size", "16"])
-    # Both splits (P=39 and P=30 pairs, T padded to 16) go through one (16, 16, 8) shape: one compile.
-    assert prefix_rewards._cache_size() - before == 1
+    # Both splits (P=39 and P=30 pairs, T padded to 16) go through one (16, 16, 8) shape: at most one
+    # compile (none if another test file already compiled that shape in this session).
+    assert prefix_rewards._cache_size() - before <= 1
     printed = capsys.readouterr().out
     assert "(a) demo reward alignment" in printed and "eval (3 tasks)" in printed and "train (3 tasks)" in printed
 
