@@ -107,3 +107,26 @@ def test_bad_instructions_and_tasks_are_rejected(tmp_path):
         M.load_instructions(p)
     with pytest.raises(ValueError, match="unknown tasks"):
         M.generate(tmp_path, tasks=["rech"], render=False, progress=False)
+
+
+def test_llm_paraphrase_path_with_a_fake_model_writes_valid_json():
+    from rewind_jax.data.instructions import generate as G
+
+    calls = []
+
+    def fake(prompt):  # numbered lines, a repeat of the canonical text and a duplicate: all must be cleaned
+        calls.append(prompt)
+        text = prompt.split("Instruction: ")[1].strip()
+        k = len(calls)
+        return f"1. {text}\n2) Variant A{k} of it\n- Variant B{k} of it\n\"Variant B{k} of it\"\nVariant C{k}!\nVariant D{k}"
+
+    canonical = {t: e["canonical"] for t, e in M.load_instructions()["tasks"].items()}
+    data = G.paraphrase_all(fake, canonical)
+    M.validate_instructions(data)
+    k = 1 + list(canonical).index("reach")  # one call per task: the first reply already has 4
+    assert data["tasks"]["reach"]["train"] == [f"Variant A{k} of it.", f"Variant B{k} of it.", f"Variant C{k}!",
+                                               f"Variant D{k}."]
+    assert all(len(data["tasks"][t]["heldout"]) == 3 for t in EVAL_TASKS)
+    assert G.parse_paraphrases("1. Open it.\nOpen it.\n", "open it.") == []
+    with pytest.raises(RuntimeError, match="expected 4"):
+        G.paraphrase_all(lambda p: "only one line", {"reach": "Reach."})
