@@ -11,7 +11,10 @@ from typing import Literal
 
 from rewind_jax.data.clips import ClipSamplerConfig
 from rewind_jax.reward.model import RewardModelConfig
+from rewind_jax.reward.labeling import LabelConfig
 from rewind_jax.reward.trainer import RewardTrainConfig
+from rewind_jax.rl.iql import IQLConfig
+from rewind_jax.rl.offline import OfflineConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,7 +38,8 @@ class DataConfig:
     """Where the reward phase's embedded trajectories come from."""
 
     train: str | None = None
-    """TrajectoryStore HDF5 (or a release embedding HDF5) of target-task demos; None = synthetic store."""
+    """TrajectoryStore HDF5 (or a release embedding HDF5, or a folder holding train_demos.emb.h5) of
+    target-task demos; the offline phase labels these too. None = synthetic store."""
     oxe: str | None = None
     """Optional OXE TrajectoryStore / release OXE embedding file mixed in at sampler.oxe_fraction."""
     eval: str | None = None
@@ -68,6 +72,12 @@ class Config:
     """Reward-phase clip sampling (rewind, mismatch, rolled negatives, OXE mix)."""
     reward: RewardTrainConfig = RewardTrainConfig()
     """Reward-phase optimisation, evaluation and checkpointing."""
+    reward_ckpt: str | None = None
+    """Reward run folder whose model labels demos (offline) and rollouts (online)."""
+    iql: IQLConfig = IQLConfig()
+    """Offline IQL hyper-parameters."""
+    offline: OfflineConfig = OfflineConfig()
+    """Offline loop: steps, labelling, checkpoints."""
 
 
 def _tiny() -> Config:
@@ -78,12 +88,17 @@ def _tiny() -> Config:
                                 ff_dim=128, head_dim=32),
         sampler=ClipSamplerConfig(batch_size=64),
         reward=RewardTrainConfig(steps=300, eval_every=50, log_every=10, steps_per_call=10),
+        iql=IQLConfig(hidden_dims=(64, 64), num_critics=4, batch_size=64),
+        offline=OfflineConfig(steps=2000, updates_per_call=250, log_every=250, ckpt_every=1000,
+                              label=LabelConfig(success_bonus=10.0)),
     )
 
 
 def _koch() -> Config:
     # Real robot (REFERENCE §8): 10k reward steps.
-    return Config(preset="koch", out="runs/koch-reward", reward=RewardTrainConfig(steps=10_000, eval_every=500))
+    return Config(preset="koch", out="runs/koch-reward", reward=RewardTrainConfig(steps=10_000, eval_every=500),
+                  offline=OfflineConfig(steps=20_000, label=LabelConfig(success_bonus=125.0)),
+                  iql=IQLConfig(num_critics=5))
 
 
 PRESETS = {"metaworld": Config(), "tiny": _tiny(), "koch": _koch()}

@@ -38,7 +38,7 @@ def run_reward(cfg: configs.Config) -> dict:
         print(f"[reward] no --data.train given: training on the synthetic store "
               f"({target.num_trajectories} trajectories, {target.num_tasks} tasks)", file=sys.stderr)
     else:
-        target = open_store(d.train, "data.train")
+        target = open_store(_demo_path(d.train), "data.train")
         eval_store = open_store(d.eval, "data.eval") if d.eval else None
     oxe = open_store(d.oxe, "data.oxe") if d.oxe else None
     if eval_store is not None:
@@ -51,10 +51,40 @@ def run_reward(cfg: configs.Config) -> dict:
     return summary
 
 
+def _demo_path(path: str) -> str:
+    import os
+    return os.path.join(path, "train_demos.emb.h5") if os.path.isdir(path) else path
+
+
+def run_offline(cfg: configs.Config) -> dict:
+    from rewind_jax.checkpoint import config_to_json
+    from rewind_jax.data.loading import open_store
+    from rewind_jax.data.synthetic import synthetic_store
+    from rewind_jax.rl.offline import train_offline
+
+    d, m = cfg.data, cfg.model
+    if d.train is None:
+        s = d.synthetic
+        demos = synthetic_store(seed=s.seed, num_tasks=s.num_tasks, demos_per_task=s.demos_per_task,
+                                min_length=s.min_length, max_length=s.max_length, frame_dim=m.frame_dim,
+                                text_dim=m.text_dim)
+        print("[offline] no --data.train given: labelling the synthetic store", file=sys.stderr)
+    else:
+        demos = open_store(_demo_path(d.train), "data.train")
+    summary = train_offline(cfg.reward_ckpt, demos, cfg.iql, cfg.offline, cfg.out, resume=cfg.resume,
+                            run_config=config_to_json(cfg), progress=cfg.progress, log_backend=cfg.log_backend)
+    print(summary)
+    return summary
+
+
 def main(argv: list[str] | None = None):
     cfg = parse(sys.argv[1:] if argv is None else argv)
     if cfg.phase == "reward":
         return run_reward(cfg)
+    if cfg.phase == "offline":
+        if cfg.reward_ckpt is None and not cfg.resume:
+            raise SystemExit("--phase offline needs --reward-ckpt RUN_DIR (a reward run folder)")
+        return run_offline(cfg)
     raise SystemExit(f"--phase {cfg.phase}: not built yet")
 
 

@@ -3,7 +3,9 @@
 Each task has a random start and goal embedding; frame t of a trajectory of length T is the
 interpolation start + (t / (T-1)) * (goal - start) plus noise, so progress is readable from the frame
 and the instruction tells which task's goal counts. Instructions are a task vector plus paraphrase
-noise; held-out paraphrases use fresh noise. Honest name in metadata: frame_encoder="synthetic".
+noise; held-out paraphrases use fresh noise. Proprio is the frame's first 4 dims and the action the
+(tanh-squashed) direction to the next frame's, so the offline phase has something to imitate.
+Honest name in metadata: frame_encoder="synthetic".
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ def synthetic_store(seed: int = 0, num_tasks: int = 6, demos_per_task: int = 5, 
     """
     rng = np.random.default_rng(seed)
     demo_rng = np.random.default_rng(seed + 1_000_003 if demo_seed is None else demo_seed)
-    trajs, tasks, instr, ho = [], [], {}, {}
+    trajs, tasks, instr, ho, acts = [], [], {}, {}, []
     for j in range(num_tasks):
         name = f"{task_prefix}-{j}"
         start, goal = rng.normal(size=(2, frame_dim))
@@ -34,6 +36,9 @@ def synthetic_store(seed: int = 0, num_tasks: int = 6, demos_per_task: int = 5, 
             p = np.linspace(0.0, 1.0, T)[:, None]
             trajs.append(start + p * (goal - start) + noise * demo_rng.normal(size=(T, frame_dim)))
             tasks.append(name)
+            # actions: the direction of the next frame's first dims (last row unused), in [-1, 1]
+            a = np.tanh(3.0 * np.diff(trajs[-1][:, :4], axis=0, append=trajs[-1][-1:, :4]))
+            acts.append(a)
         z = rng.normal(size=text_dim)
         instr[name] = z + 0.1 * rng.normal(size=(instructions_per_task, text_dim))
         ho[name] = z + 0.1 * rng.normal(size=(heldout_per_task, text_dim))
@@ -41,5 +46,6 @@ def synthetic_store(seed: int = 0, num_tasks: int = 6, demos_per_task: int = 5, 
     ho_texts = {n: [f"{n} paraphrase {i}" for i in range(len(v))] for n, v in ho.items()}
     return TrajectoryStore.build(
         trajs, tasks, instr, texts, ho, ho_texts,
+        proprio=[t[:, :4] for t in trajs], actions=acts,
         metadata={"frame_encoder": "synthetic", "text_encoder": "synthetic", "source": "synthetic",
                   "seed": seed, "demo_seed": demo_seed})

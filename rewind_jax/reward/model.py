@@ -123,8 +123,9 @@ class ReWiNDTransformer(nn.Module):
         return jax.nn.sigmoid(out.astype(jnp.float32))
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def init_params(key: jax.Array, cfg: RewardModelConfig):
-    """Float32 parameters for ``cfg``."""
+    """Float32 parameters for ``cfg`` (jitted: eager init of the paper model is slow on CPU)."""
     model = ReWiNDTransformer(cfg)
     frames = jnp.zeros((1, cfg.num_frames, cfg.frame_dim), jnp.float32)
     text = jnp.zeros((1, cfg.text_dim), jnp.float32)

@@ -90,11 +90,70 @@ def create_state(model_cfg: RewardModelConfig, train_cfg: RewardTrainConfig) -> 
     return RewardTrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state, rng=k_run)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+    """Everything static about a train step; hashable so compiled steps are shared across trainers."""
+
+    model_cfg: RewardModelConfig
+    sampler_cfg: ClipSamplerConfig
+    train_cfg: RewardTrainConfig
+    dtype_name: str
+    mesh: Any
+
+    @property
+    def model(self):
+        return ReWiNDTransformer(self.model_cfg, dtype=jnp.dtype(self.dtype_name))
+
+
+def _shard_batch(setup: _Setup, batch):
+    sharding = NamedSharding(setup.mesh, P(parallel.DATA_AXIS))
+    return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, sharding), batch)
+
+
+def _loss(setup: _Setup, params, batch, dropout_key, deterministic):
+    pred = setup.model.apply({"params": params}, batch["frames"], batch["text"],
+                             deterministic=deterministic, rngs={"dropout": dropout_key})
+    return progress_loss(pred, batch["progress"], batch["mask"]), pred
+
+
+def _update(setup: _Setup, state: RewardTrainState, batch, rng, k_drop):
+    """One gradient step on a given batch; ``rng`` becomes the state's next key."""
+    (loss, pred), grads = jax.value_and_grad(functools.partial(_loss, setup), has_aux=True)(
+        state.params, batch, k_drop, False)
+    updates, opt_state = make_optimizer(setup.train_cfg).update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    m = batch["mask"]
+    metrics = {"train/loss": loss, "train/grad_norm": optax.tree.norm(grads),
+               "train/pred_mean": jnp.sum(pred * m) / jnp.maximum(jnp.sum(m), 1.0)}
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng), metrics
+
+
+def _step(setup: _Setup, state: RewardTrainState, target, oxe):
+    """Sample a batch on device, then one gradient step."""
+    rng, k_batch, k_drop = jax.random.split(state.rng, 3)
+    batch = _shard_batch(setup, sample_batch(k_batch, target, oxe, cfg=setup.sampler_cfg))
+    return _update(setup, state, batch, rng, k_drop)
+
+
+@functools.partial(jax.jit, static_argnames=("setup", "n"), donate_argnames=("state",))
+def _train_n(state, target, oxe, *, setup: _Setup, n: int):
+    """n train steps as one lax.scan; metrics are averaged over the n steps."""
+    state, metrics = jax.lax.scan(lambda s, _: _step(setup, s, target, oxe), state, None, length=n)
+    return state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+
+@functools.partial(jax.jit, static_argnames=("setup",))
+def _eval_loss(params, key, arrays, *, setup: _Setup):
+    batch = _shard_batch(setup, sample_batch(key, arrays, None, cfg=setup.sampler_cfg))
+    return _loss(setup, params, batch, key, True)[0]
+
+
 class RewardTrainer:
-    """Holds the compiled train/eval calls for one (model, sampler, optimiser, mesh) setting.
+    """The compiled train/eval calls for one (model, sampler, optimiser, mesh) setting.
 
     ``train(state, n)`` runs n steps in one call; data arrays live on the devices (replicated), the
-    sampled batch is sharded over the mesh's 'data' axis, parameters are replicated.
+    sampled batch is sharded over the mesh's 'data' axis, parameters are replicated. Compiled steps are
+    cached on the (hashable) setting, so several trainers with one setting compile once.
     """
 
     def __init__(self, model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig,
@@ -112,48 +171,11 @@ class RewardTrainer:
         if rows % self.mesh.devices.size:
             raise ValueError(f"batch of {rows} rows does not divide over {self.mesh.devices.size} devices")
         self.dtype = resolve_dtype(train_cfg.compute_dtype)
-        self.model = ReWiNDTransformer(model_cfg, dtype=self.dtype)
-        self.tx = make_optimizer(train_cfg)
+        self.setup = _Setup(model_cfg, sampler_cfg, train_cfg, jnp.dtype(self.dtype).name, self.mesh)
         rep = parallel.replicated(self.mesh)
         self.target = jax.device_put(target.device_arrays(), rep)
         self.oxe = None if oxe is None else jax.device_put(oxe.device_arrays(), rep)
-        self._batch_sharding = NamedSharding(self.mesh, P(parallel.DATA_AXIS))
-        self._train = jax.jit(self._train_impl, static_argnums=(3,), donate_argnums=(0,))
-        self._loss_on = jax.jit(self._loss_on_batch)
 
-    # -- compiled pieces --------------------------------------------------------------------------
-    def _sample(self, key, target, oxe):
-        batch = sample_batch(key, target, oxe, cfg=self.sampler_cfg)
-        return jax.tree_util.tree_map(lambda x: jax.lax.with_sharding_constraint(x, self._batch_sharding), batch)
-
-    def _loss(self, params, batch, dropout_key, deterministic):
-        pred = self.model.apply({"params": params}, batch["frames"], batch["text"],
-                                deterministic=deterministic, rngs={"dropout": dropout_key})
-        return progress_loss(pred, batch["progress"], batch["mask"]), pred
-
-    def _step(self, state: RewardTrainState, target, oxe):
-        rng, k_batch, k_drop = jax.random.split(state.rng, 3)
-        batch = self._sample(k_batch, target, oxe)
-        (loss, pred), grads = jax.value_and_grad(self._loss, has_aux=True)(state.params, batch, k_drop, False)
-        updates, opt_state = self.tx.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        m = batch["mask"]
-        metrics = {"train/loss": loss, "train/grad_norm": optax.global_norm(grads),
-                   "train/pred_mean": jnp.sum(pred * m) / jnp.maximum(jnp.sum(m), 1.0)}
-        return state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng), metrics
-
-    def _train_impl(self, state, target, oxe, n: int):
-        def body(s, _):
-            return self._step(s, target, oxe)
-        state, metrics = jax.lax.scan(body, state, None, length=n)
-        return state, jax.tree_util.tree_map(jnp.mean, metrics)
-
-    def _loss_on_batch(self, params, key, target):
-        batch = self._sample(key, target, None)
-        loss, _ = self._loss(params, batch, key, True)
-        return loss
-
-    # -- public -----------------------------------------------------------------------------------
     def init_state(self) -> RewardTrainState:
         return parallel.replicate(self.mesh, create_state(self.model_cfg, self.train_cfg))
 
@@ -162,14 +184,14 @@ class RewardTrainer:
 
     def train(self, state: RewardTrainState, n: int):
         """n steps in one compiled call -> (state, mean metrics as floats)."""
-        state, metrics = self._train(state, self.target, self.oxe, int(n))
+        state, metrics = _train_n(state, self.target, self.oxe, setup=self.setup, n=int(n))
         return state, {k: float(v) for k, v in metrics.items()}
 
     def evaluate(self, params, store: TrajectoryStore, seed: int = 12345) -> dict[str, float]:
         """Held-out loss on fixed sampled batches and demo-alignment Spearman on the store's demos."""
         arrays = jax.device_put(store.device_arrays(), parallel.replicated(self.mesh))
         keys = jax.random.split(jax.random.PRNGKey(seed), self.train_cfg.eval_batches)
-        losses = [float(self._loss_on(params, k, arrays)) for k in keys]
+        losses = [float(_eval_loss(params, k, arrays, setup=self.setup)) for k in keys]
         return {"eval/loss": float(np.mean(losses)),
                 "eval/demo_spearman": demo_alignment_spearman(params, self.model_cfg, store, self.dtype)}
 
@@ -209,7 +231,9 @@ def train_reward(model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig, t
     from rewind_jax.checkpoint import CheckpointError, RunCheckpoints
     from rewind_jax.logging import MetricsLogger
 
-    run_config = run_config or {"model": dataclasses.asdict(model_cfg)}
+    run_config = dict(run_config or {"model": dataclasses.asdict(model_cfg)})
+    # Which encoders made the training data: later phases refuse stores encoded otherwise.
+    run_config["data_metadata"] = {k: target.metadata.get(k) for k in ("frame_encoder", "text_encoder", "source")}
     if not resume and os.path.exists(os.path.join(out_dir, "checkpoints", "last")) and \
             os.listdir(os.path.join(out_dir, "checkpoints", "last")):
         raise CheckpointError(f"{out_dir}: already holds checkpoints; pass --resume to continue it "

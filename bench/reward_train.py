@@ -1,0 +1,131 @@
+"""Reward-phase throughput: end-to-end steps/s (on-device sampling + train step), the step alone, and
+model FLOPs utilisation, at the paper's shapes (batch 1024 -> 2048 rows after the roll, 16 frames,
+13.3M-parameter model). Writes JSON with the device.
+
+    python bench/reward_train.py [--quick] [--dtype auto|float32|bfloat16] [--out bench/out/reward_train.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rewind_jax.data.clips import ClipSamplerConfig, sample_batch
+from rewind_jax.data.synthetic import synthetic_store
+from rewind_jax.reward.model import RewardModelConfig, count_params
+from rewind_jax.reward.trainer import RewardTrainConfig, RewardTrainer, _step, _update
+
+# Dense peak FLOP/s per chip, for utilisation (bf16 / fp32-tf32 tensor-core peaks of the SXM parts).
+PEAK = {"H100": {"bfloat16": 989e12, "float32": 494e12}, "H200": {"bfloat16": 989e12, "float32": 494e12}}
+
+
+def device_info():
+    d = jax.devices()[0]
+    return {"platform": d.platform, "device_kind": d.device_kind, "num_devices": jax.device_count(),
+            "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
+
+
+def peak_flops(kind: str, dtype: str):
+    for k, v in PEAK.items():
+        if k in kind:
+            return v[dtype]
+    return None
+
+
+def timed(fn, reps):
+    out = fn()
+    jax.block_until_ready(out)
+    t = time.perf_counter()
+    for _ in range(reps):
+        out = fn()
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t) / reps
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="small batch and few steps (CPU smoke run)")
+    ap.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"])
+    ap.add_argument("--steps-per-call", type=int, default=20)
+    ap.add_argument("--out", default="bench/out/reward_train.json")
+    args = ap.parse_args()
+
+    model = RewardModelConfig()
+    batch = 64 if args.quick else 1024
+    spc = 2 if args.quick else args.steps_per_call
+    reps = 2 if args.quick else 5
+    sampler = ClipSamplerConfig(batch_size=batch)
+    train_cfg = RewardTrainConfig(steps=100_000, compute_dtype=args.dtype, steps_per_call=spc)
+    # MetaWorld-like target data (20 tasks x 5 demos x ~32 frames) and an OXE-like store.
+    target = synthetic_store(num_tasks=20, demos_per_task=5, min_length=32, max_length=32,
+                             frame_dim=model.frame_dim, text_dim=model.text_dim, instructions_per_task=5)
+    oxe = synthetic_store(seed=1, num_tasks=200 if args.quick else 2000, demos_per_task=1, min_length=16,
+                          max_length=16, frame_dim=model.frame_dim, text_dim=model.text_dim,
+                          instructions_per_task=1, task_prefix="oxe")
+    results = {"device": device_info(), "batch": batch, "rows_per_step": 2 * batch, "frames": 16,
+               "params": None, "steps_per_call": spc, "runs": []}
+    for with_oxe in (False, True):
+        tr = RewardTrainer(model, sampler, train_cfg, target, oxe if with_oxe else None)
+        state = tr.init_state()
+        results["params"] = count_params(state.params)
+        results["dtype"] = jnp.dtype(tr.dtype).name
+        holder = {"s": state}
+
+        def run_e2e():
+            holder["s"], m = tr.train(holder["s"], spc)
+            return holder["s"].params
+
+        t_call = timed(run_e2e, reps)
+        # Cost of one step from XLA's own count (forward + backward + optimizer + sampling).
+        lowered = jax.jit(lambda s, t, o: _step(tr.setup, s, t, o)).lower(holder["s"], tr.target, tr.oxe)
+        compiled = lowered.compile()
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        flops = float(ca.get("flops", float("nan"))) if ca else float("nan")
+        results["runs"].append({"mode": "end_to_end", "oxe_mix": with_oxe,
+                                "steps_per_s": spc / t_call, "flops_per_step": flops})
+
+    # The step alone: one pre-sampled batch, repeated (no sampling in the timed call).
+    tr = RewardTrainer(model, sampler, train_cfg, target, None)
+    state = tr.init_state()
+    b = sample_batch(jax.random.PRNGKey(0), tr.target, None, cfg=sampler)
+
+    def step_only(s, batch_):
+        def body(c, _):
+            rng, k_drop = jax.random.split(c.rng)
+            return _update(tr.setup, c, batch_, rng, k_drop)
+        return jax.lax.scan(body, s, None, length=spc)
+
+    step_fn = jax.jit(step_only, donate_argnums=(0,))
+    holder = {"s": state}
+
+    def run_step():
+        holder["s"], _ = step_fn(holder["s"], b)
+        return holder["s"].params
+
+    t_step = timed(run_step, reps)
+    results["runs"].append({"mode": "step_only", "oxe_mix": False, "steps_per_s": spc / t_step})
+    pk = peak_flops(results["device"]["device_kind"], results["dtype"])
+    for r in results["runs"]:
+        f = r.get("flops_per_step") or results["runs"][0]["flops_per_step"]
+        r["achieved_tflops"] = f * r["steps_per_s"] / 1e12
+        r["mfu"] = (f * r["steps_per_s"] / pk) if pk else None
+    results["peak_flops_assumed"] = pk
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(results, f, indent=2)
+    print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,143 @@
+"""Label demos with the reward model and build offline RL transitions (REFERENCE §6).
+
+For a trajectory of T+1 frames (T actions) and an instruction z, the reward of action t is the
+progress after it, R(o_0..o_{t+1}, z) (the release's choice), plus the success bonus on the last action
+of a successful trajectory, which is also the terminal transition. Every training instruction of the
+task labels its own copy of the trajectory, so the transition count is sum_k T_k * n_instructions(task_k).
+
+The policy observation is ``[instruction (E) | frame embedding (D) | proprio (P)]``; the release meant
+this layout, but a slicing bug dropped the proprio and half the image embedding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+
+import h5py
+import jax.numpy as jnp
+import numpy as np
+
+from rewind_jax.data.store import TrajectoryStore
+from rewind_jax.reward.model import RewardModelConfig, prefix_rewards
+
+FORMAT = "rewind-transitions"
+VERSION = 1
+KEYS = ("obs", "actions", "rewards", "next_obs", "dones")
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelConfig:
+    """How demos become offline transitions."""
+
+    success_bonus: float = 200.0
+    """Added to the reward of a successful trajectory's last action (paper: 200 MetaWorld, 125 real;
+    release: 64)."""
+    all_instructions: bool = True
+    """Label each trajectory once per training instruction of its task (release); False = canonical only."""
+    chunk: int = 256
+    """Clips per reward-model call inside the compiled labelling."""
+
+
+def policy_observation(text: np.ndarray, frames: np.ndarray, proprio: np.ndarray | None) -> np.ndarray:
+    """(T, E + D + P) = [instruction | frame embedding | proprio], text (E,), frames (T, D), proprio (T, P)."""
+    parts = [np.broadcast_to(text, (len(frames), text.shape[-1])), frames]
+    if proprio is not None:
+        parts.append(proprio)
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def label_store(params, model_cfg: RewardModelConfig, store: TrajectoryStore, cfg: LabelConfig = LabelConfig(),
+                success: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """Transitions of every (trajectory, instruction) pair, rewards from one batched compiled call.
+
+    Needs ``store.actions`` (and uses ``store.proprio`` when present). ``success`` (K,) bool marks the
+    trajectories that end in success (default: outcome "demo" or "success"). Returns (arrays, info):
+    arrays obs (N, O), actions (N, A), rewards (N,), next_obs (N, O), dones (N,) float32, plus
+    traj (N,) int32, instruction (N,) int32 row into store.instructions, t (N,) int32 step index.
+    """
+    if store.actions is None:
+        raise ValueError("store has no 'actions': offline labelling needs demos with actions "
+                         "(encode episode stores with rewind_jax.encoders.encode)")
+    if success is None:
+        success = np.array([o in ("demo", "success") for o in store.outcomes])
+    pairs = []  # (trajectory, instruction row)
+    for k in range(store.num_trajectories):
+        j = int(store.traj_task[k])
+        n = int(store.instr_count[j]) if cfg.all_instructions else 1
+        pairs += [(k, int(store.instr_start[j]) + i) for i in range(n)]
+    traj = np.array([p[0] for p in pairs], np.int32)
+    instr = np.array([p[1] for p in pairs], np.int32)
+    frames, lengths = store.padded()
+    # Pad the pair count to a multiple of 8 so nearby dataset sizes share a compiled shape.
+    n_pairs = len(pairs)
+    pad = (-n_pairs) % 8
+    idx = np.concatenate([traj, np.zeros(pad, np.int32)])
+    txt = store.instructions[np.concatenate([instr, np.zeros(pad, np.int32)])]
+    rewards = np.asarray(prefix_rewards(params, jnp.asarray(frames[idx]), jnp.asarray(lengths[idx]),
+                                        jnp.asarray(txt), cfg=model_cfg, chunk=cfg.chunk))[:n_pairs]
+    out = {k: [] for k in KEYS + ("traj", "instruction", "t")}
+    for p, (k, i) in enumerate(pairs):
+        T1 = int(store.lengths[k])  # frames = T + 1
+        o = int(store.offsets[k])
+        f = store.frames[o:o + T1].astype(np.float32)
+        pr = None if store.proprio is None else store.proprio[o:o + T1]
+        obs = policy_observation(store.instructions[i], f, pr)
+        r = rewards[p, 1:T1].astype(np.float32).copy()  # action t -> progress at frame t + 1
+        done = np.zeros(T1 - 1, np.float32)
+        if success[k]:
+            r[-1] += cfg.success_bonus
+            done[-1] = 1.0
+        out["obs"].append(obs[:-1])
+        out["next_obs"].append(obs[1:])
+        out["actions"].append(store.actions[o:o + T1 - 1].astype(np.float32))
+        out["rewards"].append(r)
+        out["dones"].append(done)
+        out["traj"].append(np.full(T1 - 1, k, np.int32))
+        out["instruction"].append(np.full(T1 - 1, i, np.int32))
+        out["t"].append(np.arange(T1 - 1, dtype=np.int32))
+    arrays = {k: np.concatenate(v, 0) for k, v in out.items()}
+    info = {"num_pairs": n_pairs, "num_transitions": int(len(arrays["rewards"])),
+            "obs_layout": {"instruction": store.text_dim, "frame": store.frame_dim,
+                           "proprio": 0 if store.proprio is None else int(store.proprio.shape[1])},
+            "success_bonus": cfg.success_bonus, "store_metadata": store.metadata}
+    return arrays, info
+
+
+def save_transitions(path: str, arrays: dict[str, np.ndarray], info: dict) -> None:
+    """Write atomically; ``info`` (JSON) should say which reward checkpoint made the labels."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".h5", dir=folder)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT
+            f.attrs["version"] = VERSION
+            f.attrs["info"] = json.dumps(info, sort_keys=True, default=str)
+            for k, v in arrays.items():
+                f.create_dataset(k, data=v)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_transitions(path: str) -> tuple[dict[str, np.ndarray], dict]:
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: labelled transitions not found")
+    with h5py.File(path, "r") as f:
+        if f.attrs.get("format") != FORMAT:
+            raise ValueError(f"{path}: attribute 'format' is {f.attrs.get('format')!r}, expected {FORMAT!r}")
+        missing = [k for k in KEYS if k not in f]
+        if missing:
+            raise ValueError(f"{path}: missing field(s) {missing}")
+        arrays = {k: f[k][()] for k in f.keys()}
+        info = json.loads(f.attrs["info"])
+    n = len(arrays["rewards"])
+    for k in KEYS:
+        if arrays[k].shape[0] != n:
+            raise ValueError(f"{path}: field '{k}' has {arrays[k].shape[0]} rows, expected {n}")
+    return arrays, info

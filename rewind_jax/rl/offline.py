@@ -1,0 +1,147 @@
+"""The offline phase: label demos with a reward checkpoint, then pre-train the policy with IQL on device.
+
+Run folder (see rewind_jax.checkpoint): config.json, transitions.h5 (the labelled set, reusable),
+checkpoints/last (IQL state + PRNG key + step), metrics.jsonl.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rewind_jax import parallel
+from rewind_jax.data.store import TrajectoryStore
+from rewind_jax.reward.labeling import LabelConfig, label_store, load_transitions, save_transitions
+from rewind_jax.rl import iql
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineConfig:
+    """Offline pre-training loop (IQL hyper-parameters live in IQLConfig)."""
+
+    steps: int = 100_000
+    """IQL updates (paper: 100k MetaWorld, 20k real robot; release: 15k)."""
+    updates_per_call: int = 1000
+    """Updates fused into one compiled lax.scan call."""
+    log_every: int = 1000
+    """Write a metrics.jsonl line every this many updates (a multiple of updates_per_call is best)."""
+    ckpt_every: int = 10_000
+    """Save the last checkpoint every this many updates."""
+    seed: int = 0
+    """PRNG seed of initialisation and minibatch sampling."""
+    num_devices: int | None = None
+    """Devices in the data-parallel mesh (None = all; 1 = no sharding)."""
+    reward_checkpoint: str = "best"
+    """Which reward checkpoint labels the demos: 'best' or 'last'."""
+    label: LabelConfig = LabelConfig()
+    """Labelling of demos into transitions."""
+
+
+def build_transitions(reward_ckpt: str, demos: TrajectoryStore, cfg: OfflineConfig) -> tuple[dict, dict]:
+    """Label ``demos`` with the reward run in ``reward_ckpt``; checks the store matches its encoders."""
+    from rewind_jax.reward.trainer import load_reward_checkpoint
+    params, model_cfg, run_cfg = load_reward_checkpoint(reward_ckpt, cfg.reward_checkpoint)
+    if demos.frame_dim != model_cfg.frame_dim or demos.text_dim != model_cfg.text_dim:
+        raise ValueError(f"demo store has frame_dim={demos.frame_dim}, text_dim={demos.text_dim}; the reward "
+                         f"model in {reward_ckpt} expects {model_cfg.frame_dim}, {model_cfg.text_dim}")
+    trained_on = run_cfg.get("data_metadata", {})
+    for key in ("frame_encoder", "text_encoder"):
+        a, b = trained_on.get(key), demos.metadata.get(key)
+        if a and b and a != b:
+            raise ValueError(f"demo store was encoded with {key}={b!r} but the reward model in {reward_ckpt} "
+                             f"was trained on {a!r}")
+    arrays, info = label_store(params, model_cfg, demos, cfg.label)
+    info.update({"reward_ckpt": os.path.abspath(reward_ckpt), "reward_checkpoint": cfg.reward_checkpoint})
+    return arrays, info
+
+
+def _device_data(arrays: dict, mesh) -> dict:
+    data = {k: jnp.asarray(arrays[k], jnp.float32) for k in iql.DATA_KEYS}
+    return data if mesh is None else parallel.replicate(mesh, data)
+
+
+def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cfg: iql.IQLConfig,
+                  cfg: OfflineConfig, out_dir: str, *, resume: bool = False, run_config: dict | None = None,
+                  progress: bool = True, transitions: tuple[dict, dict] | None = None,
+                  stop_after: int | None = None, log_backend: str = "none") -> dict:
+    """Label (or reuse out_dir/transitions.h5, or the given ``transitions``), then run IQL.
+
+    Returns a summary with the final step and the last metrics. ``stop_after`` ends early (tests).
+    """
+    from tqdm.auto import tqdm
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints
+    from rewind_jax.logging import MetricsLogger
+
+    os.makedirs(out_dir, exist_ok=True)
+    t_path = os.path.join(out_dir, "transitions.h5")
+    if transitions is None:
+        if os.path.exists(t_path):
+            transitions = load_transitions(t_path)
+        else:
+            if reward_ckpt is None or demos is None:
+                raise ValueError("offline phase needs --reward-ckpt and demos (--data.train) to label")
+            transitions = build_transitions(reward_ckpt, demos, cfg)
+            save_transitions(t_path, *transitions)
+    arrays, info = transitions
+    obs_dim, act_dim = int(arrays["obs"].shape[1]), int(arrays["actions"].shape[1])
+    run_config = dict(run_config or {})
+    run_config["offline_dims"] = {"obs_dim": obs_dim, "act_dim": act_dim, "obs_layout": info.get("obs_layout")}
+    ckpt_dir_last = os.path.join(out_dir, "checkpoints", "last")
+    if not resume and os.path.isdir(ckpt_dir_last) and os.listdir(ckpt_dir_last):
+        raise CheckpointError(f"{out_dir}: already holds checkpoints; pass --resume or choose another --out")
+    ckpt = RunCheckpoints(out_dir, run_config, ignore_on_resume=("resume", "offline.updates_per_call"))
+    mesh = None if cfg.num_devices == 1 or (cfg.num_devices is None and jax.device_count() == 1) \
+        else parallel.make_mesh(cfg.num_devices)
+    k_init, k_run = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    state = {"iql": iql.create(k_init, obs_dim, act_dim, iql_cfg), "rng": k_run}
+    start = 0
+    if resume and ckpt.latest_step() is not None:
+        state = ckpt.restore(state)
+        start = int(state["iql"].step)
+    data = _device_data(arrays, mesh)
+    logger = MetricsLogger(out_dir, resume_step=start if resume else None, backend=log_backend, config=run_config)
+    end = cfg.steps if stop_after is None else min(cfg.steps, stop_after)
+    bar = tqdm(total=cfg.steps, initial=start, disable=not progress, desc="offline IQL", unit="upd")
+    step, last, t0 = start, {}, time.perf_counter()
+    while step < end:
+        n = min(cfg.updates_per_call, end - step, _to_next(step, cfg.log_every), _to_next(step, cfg.ckpt_every))
+        rng, k = jax.random.split(state["rng"])
+        new_iql, metrics = iql.update_n(state["iql"], k, data, n, mesh)
+        state = {"iql": new_iql, "rng": rng}
+        step += n
+        bar.update(n)
+        if step % cfg.log_every == 0 or step == end:
+            last = {k_: float(np.mean(v)) for k_, v in jax.device_get(metrics).items()}
+            logger.log(step, last, phase="offline")
+        if step % cfg.ckpt_every == 0 or step == end:
+            ckpt.save_last(step, state)
+    bar.close()
+    logger.close()
+    ckpt.close()
+    return {"step": step, "seconds": time.perf_counter() - t0, "num_transitions": int(len(arrays["rewards"])),
+            **{f"last/{k}": v for k, v in last.items()}}
+
+
+def _to_next(step: int, every: int) -> int:
+    return every - step % every
+
+
+def load_offline_checkpoint(run_dir: str):
+    """(IQLState, IQLConfig, run config dict) from an offline run folder (restores on any device)."""
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, read_config
+    cfg = read_config(run_dir)
+    dims = cfg.get("offline_dims")
+    if dims is None or "iql" not in cfg:
+        raise CheckpointError(f"{run_dir}/config.json: no 'offline_dims'/'iql' — not an offline run folder")
+    iql_cfg = iql.IQLConfig(**cfg["iql"])
+    target = {"iql": iql.create(jax.random.PRNGKey(0), dims["obs_dim"], dims["act_dim"], iql_cfg),
+              "rng": jax.random.PRNGKey(0)}
+    ckpt = RunCheckpoints(run_dir)
+    state = ckpt.restore(target)
+    ckpt.close()
+    return state["iql"], iql_cfg, cfg
