@@ -1,0 +1,278 @@
+"""Soft actor-critic for online fine-tuning (REFERENCE.md §7), warm-startable from IQL.
+
+One ``update`` (the shape of rlpd / wsrl ``update_high_utd``): ``utd`` critic steps as one ``lax.scan``
+over minibatches (each followed by Polyak averaging of the targets), then one actor step and one
+temperature step on the last minibatch. Critic targets use the min over k sampled target members; the
+entropy term is left out of the target unless ``backup_entropy``. With ``kl_alpha`` set, the entropy
+bonus is replaced by a KL penalty toward a frozen prior policy (paper §8): the actor maximises
+Q - alpha KL(pi || pi_prior), and the critic target subtracts alpha KL at s' (``backup_kl``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Sequence
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
+
+from rewind_jax.rl import networks as nets
+from rewind_jax.rl.replay import ROW_KEYS
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC hyper-parameters (defaults: the paper, REFERENCE.md §7)."""
+
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critic ensemble."""
+    temperature_lr: float = 3e-4
+    """Adam learning rate of log(temperature)."""
+    init_temperature: float = 1.0
+    """Initial entropy temperature."""
+    target_entropy: float | None = None
+    """Target entropy of the learned temperature, in nats; None = -act_dim."""
+    backup_entropy: bool = False
+    """Subtract temperature * log pi(a'|s') in the critic target (the paper removes it)."""
+    num_critics: int = 10
+    """Critic ensemble size N."""
+    critics_sampled: int = 2
+    """Target members k drawn without replacement per critic step; the target uses their minimum."""
+    hidden_dims: Sequence[int] = (768, 512, 256)
+    """Hidden widths of actor and critics (must match the offline networks to warm-start)."""
+    activation: str = "relu"
+    """Hidden activation (see networks.ACTIVATIONS)."""
+    actor_layer_norm: bool = True
+    """LayerNorm in the policy."""
+    critic_layer_norm: bool = True
+    """LayerNorm in the critics."""
+    utd: int = 4
+    """Critic updates per actor update (= per env step); ``update`` expects batches (utd, B, ...)."""
+    batch_size: int = 256
+    """Minibatch size B of each critic step."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak rate of the target critics."""
+    kl_alpha: float | None = None
+    """If set, regularise toward the prior (pre-trained) policy with weight alpha instead of the entropy
+    bonus (paper §8: alpha 10 or 20); the temperature is then not used or learned."""
+    backup_kl: bool = True
+    """With ``kl_alpha``: subtract alpha * KL(pi || pi_prior)(s') in the critic target, as in the paper."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
+        checks = [
+            ("tau", 0.0 < self.tau <= 1.0, "in (0, 1]"),
+            ("gamma", 0.0 <= self.gamma <= 1.0, "in [0, 1]"),
+            ("utd", self.utd >= 1, ">= 1"),
+            ("batch_size", self.batch_size >= 1, ">= 1"),
+            ("num_critics", self.num_critics >= 1, ">= 1"),
+            ("critics_sampled", 1 <= self.critics_sampled <= self.num_critics, "in [1, num_critics]"),
+            ("init_temperature", self.init_temperature > 0, "> 0"),
+            ("kl_alpha", self.kl_alpha is None or self.kl_alpha >= 0, "None or >= 0"),
+        ]
+        for name, ok, expected in checks:
+            if not ok:
+                raise ValueError(f"SACConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
+        nets.activation_fn(self.activation)
+
+
+class SACState(flax.struct.PyTreeNode):
+    """Everything SAC trains; one TrainState (params + own optimizer state) per network."""
+
+    actor: TrainState
+    critic: TrainState
+    temperature: TrainState
+    target_critic_params: Any
+    prior_actor_params: Any  # frozen pre-trained actor for the KL option; None without it
+    step: jax.Array
+    config: SACConfig = flax.struct.field(pytree_node=False)
+
+
+def _temperature_apply(variables) -> jax.Array:
+    return jnp.exp(variables["params"]["log_temperature"])
+
+
+def actor_module(cfg: SACConfig, act_dim: int) -> nets.TanhGaussianPolicy:
+    return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm)
+
+
+def critic_module(cfg: SACConfig, num_members: int) -> nets.CriticEnsemble:
+    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm)
+
+
+def _copy(tree):
+    # fresh buffers: the state is donated, and one buffer may not be donated twice
+    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
+
+
+def _check_like(name: str, given, expected):
+    """Raise unless ``given`` has exactly the structure and leaf shapes of ``expected``."""
+    g = jax.tree_util.tree_flatten_with_path(given)[0]
+    e = jax.tree_util.tree_flatten_with_path(expected)[0]
+    gs = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in g}
+    es = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in e}
+    hint = "(hidden_dims, layer_norm, num_critics, obs_dim and act_dim must match the offline networks)"
+    if gs.keys() != es.keys():
+        extra, missing = sorted(gs.keys() - es.keys()), sorted(es.keys() - gs.keys())
+        raise ValueError(f"{name}: parameter tree differs: unexpected {extra[:4]}, missing {missing[:4]} {hint}")
+    for p, shape in es.items():
+        if gs[p] != shape:
+            raise ValueError(f"{name}{p}: found shape {gs[p]}, expected {shape} {hint}")
+
+
+def create(
+    key: jax.Array,
+    obs_dim: int,
+    act_dim: int,
+    cfg: SACConfig = SACConfig(),
+    actor_params=None,
+    critic_params=None,
+    target_critic_params=None,
+) -> SACState:
+    """SAC state; optionally warm-started from pre-trained (IQL) actor / critic / target-critic params.
+
+    The trees must match this config's networks exactly (an IQL state's ``actor.params`` and
+    ``critic.params`` do when hidden dims, LayerNorm flags and num_critics agree). The target critics
+    default to a copy of the critics. With ``kl_alpha``, the prior is a frozen copy of the initial actor.
+    """
+    for name, v in (("obs_dim", obs_dim), ("act_dim", act_dim)):
+        if int(v) < 1:
+            raise ValueError(f"{name}: found {v}, expected >= 1")
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((1, obs_dim), jnp.float32)
+    act = jnp.zeros((1, act_dim), jnp.float32)
+    actor, critic = actor_module(cfg, act_dim), critic_module(cfg, cfg.num_critics)
+    fresh_actor = actor.init(k_actor, obs)["params"]
+    fresh_critic = critic.init(k_critic, obs, act)["params"]
+    if actor_params is not None:
+        _check_like("actor_params", actor_params, fresh_actor)
+        fresh_actor = _copy(actor_params)
+    if critic_params is not None:
+        _check_like("critic_params", critic_params, fresh_critic)
+        fresh_critic = _copy(critic_params)
+    if target_critic_params is not None:
+        _check_like("target_critic_params", target_critic_params, fresh_critic)
+        target = _copy(target_critic_params)
+    else:
+        target = _copy(fresh_critic)
+    temp = {"log_temperature": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32))}
+    return SACState(
+        actor=TrainState.create(apply_fn=actor.apply, params=fresh_actor, tx=optax.adam(cfg.actor_lr)),
+        critic=TrainState.create(apply_fn=critic.apply, params=fresh_critic, tx=optax.adam(cfg.critic_lr)),
+        temperature=TrainState.create(apply_fn=_temperature_apply, params=temp, tx=optax.adam(cfg.temperature_lr)),
+        target_critic_params=target,
+        prior_actor_params=_copy(fresh_actor) if cfg.kl_alpha is not None else None,
+        step=jnp.zeros((), jnp.int32),
+        config=cfg,
+    )
+
+
+def _critic_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState, dict]:
+    cfg = state.config
+    k_act, k_sub = jax.random.split(key)
+    next_obs = batch["next_obs"]
+    mean, log_std = state.actor.apply_fn({"params": state.actor.params}, next_obs)
+    next_a, next_logp = nets.sample_tanh_gaussian(k_act, mean, log_std)
+    sub = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
+    next_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub}, next_obs, next_a).min(axis=0)
+    if cfg.kl_alpha is not None:
+        if cfg.backup_kl:
+            p_mean, p_log_std = state.actor.apply_fn({"params": state.prior_actor_params}, next_obs)
+            next_q = next_q - cfg.kl_alpha * nets.gaussian_kl(mean, log_std, p_mean, p_log_std)
+    elif cfg.backup_entropy:
+        next_q = next_q - state.temperature.apply_fn({"params": state.temperature.params}) * next_logp
+    target = jax.lax.stop_gradient(batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * next_q)
+
+    def loss_fn(params):
+        q = state.critic.apply_fn({"params": params}, batch["obs"], batch["actions"])
+        return ((q - target[None]) ** 2).mean(), q
+
+    (loss, q), g = jax.value_and_grad(loss_fn, has_aux=True)(state.critic.params)
+    critic = state.critic.apply_gradients(grads=g)
+    new_target = optax.incremental_update(critic.params, state.target_critic_params, cfg.tau)
+    return state.replace(critic=critic, target_critic_params=new_target), {"critic_loss": loss, "q_mean": q.mean()}
+
+
+def _actor_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState, dict]:
+    cfg = state.config
+    obs = batch["obs"]
+    act_dim = batch["actions"].shape[-1]
+    temp = state.temperature.apply_fn({"params": state.temperature.params})
+    prior = (
+        state.actor.apply_fn({"params": state.prior_actor_params}, obs) if cfg.kl_alpha is not None else None
+    )
+
+    def loss_fn(params):
+        mean, log_std = state.actor.apply_fn({"params": params}, obs)
+        a, logp = nets.sample_tanh_gaussian(key, mean, log_std)
+        q = state.critic.apply_fn({"params": state.critic.params}, obs, a).mean(axis=0)
+        if cfg.kl_alpha is not None:
+            kl = nets.gaussian_kl(mean, log_std, *prior)
+            return (cfg.kl_alpha * kl - q).mean(), (logp, kl)
+        return (temp * logp - q).mean(), (logp, jnp.zeros_like(logp))
+
+    (actor_loss, (logp, kl)), g = jax.value_and_grad(loss_fn, has_aux=True)(state.actor.params)
+    actor = state.actor.apply_gradients(grads=g)
+    entropy = -logp.mean()
+    metrics = {"actor_loss": actor_loss, "entropy": entropy, "temperature": temp, "kl_to_prior": kl.mean()}
+    if cfg.kl_alpha is not None:
+        return state.replace(actor=actor), metrics
+
+    target_entropy = -float(act_dim) if cfg.target_entropy is None else cfg.target_entropy
+
+    def temp_loss_fn(params):
+        t = state.temperature.apply_fn({"params": params})
+        return t * jax.lax.stop_gradient(entropy - target_entropy)
+
+    temp_loss, g = jax.value_and_grad(temp_loss_fn)(state.temperature.params)
+    metrics["temperature_loss"] = temp_loss
+    return state.replace(actor=actor, temperature=state.temperature.apply_gradients(grads=g)), metrics
+
+
+def _update(state: SACState, key: jax.Array, batches: dict) -> tuple[SACState, dict]:
+    cfg = state.config
+    k_critic, k_actor = jax.random.split(key)
+    state, cm = jax.lax.scan(
+        lambda s, xs: _critic_step(s, xs[0], xs[1]), state, (jax.random.split(k_critic, cfg.utd), batches)
+    )
+    last = jax.tree_util.tree_map(lambda x: x[-1], batches)
+    state, am = _actor_step(state, k_actor, last)
+    metrics = {k: v.mean() for k, v in cm.items()} | am
+    return state.replace(step=state.step + 1), metrics
+
+
+_update_jit = jax.jit(_update, donate_argnums=0)
+
+
+def update(state: SACState, key: jax.Array, batches: dict) -> tuple[SACState, dict]:
+    """One high-UTD update: ``utd`` critic steps (lax.scan), then one actor and temperature step.
+
+    batches: dict of ROW_KEYS with leading axes (utd, B) (e.g. a replay sample of utd * B rows reshaped).
+    Jitted; ``state`` is donated. Metrics are scalars (critic ones averaged over the utd steps).
+    """
+    cfg = state.config
+    missing = [k for k in ROW_KEYS if k not in batches]
+    if missing:
+        raise ValueError(f"batches: missing keys {missing}, expected {list(ROW_KEYS)}")
+    if batches["rewards"].ndim != 2 or batches["rewards"].shape[0] != cfg.utd:
+        raise ValueError(
+            f"batches['rewards']: found shape {tuple(batches['rewards'].shape)}, expected (utd={cfg.utd}, B)"
+        )
+    return _update_jit(state, key, {k: batches[k] for k in ROW_KEYS})
+
+
+def as_utd_batches(rows: dict, utd: int) -> dict:
+    """Reshape a flat sample of utd * B rows (e.g. ``replay.sample(buf, key, utd * B)``) to (utd, B, ...)."""
+    return {k: v.reshape((utd, -1) + v.shape[1:]) for k, v in rows.items()}
+
+
+sample_actions = nets.sample_actions
+deterministic_actions = nets.deterministic_actions
