@@ -1,0 +1,83 @@
+"""IQL offline throughput: updates/s of ``iql.update_n`` (on-device minibatch sampling + update, n per
+compiled call) at batch 256 with the paper networks (MLP 768-512-256, obs 384 + 768 + 4 = 1156, action 4)
+and 10 critics (2 sampled). Target on one H100: >= 2000 updates/s. Writes JSON with the device.
+
+    python bench/iql.py [--quick] [--out bench/out/iql.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax
+import jax.numpy as jnp
+
+from rewind_jax.rl import iql
+
+
+def device_info():
+    d = jax.devices()[0]
+    return {"platform": d.platform, "device_kind": d.device_kind, "num_devices": jax.device_count(),
+            "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
+
+
+def synthetic_dataset(key, n, obs_dim, act_dim):
+    k = jax.random.split(key, 5)
+    return {
+        "obs": jax.random.normal(k[0], (n, obs_dim)), "actions": jnp.tanh(jax.random.normal(k[1], (n, act_dim))),
+        "rewards": jax.random.uniform(k[2], (n,)), "next_obs": jax.random.normal(k[3], (n, obs_dim)),
+        "dones": (jax.random.uniform(k[4], (n,)) < 0.01).astype(jnp.float32),
+    }
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="small dataset and few updates (CPU smoke run)")
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--num-critics", type=int, default=10)
+    ap.add_argument("--dataset-size", type=int, default=50_000, help="rows (MetaWorld: 20 tasks x 5 demos x ~100 steps x 5 instructions)")
+    ap.add_argument("--updates-per-call", type=int, default=1000)
+    ap.add_argument("--calls", type=int, default=5)
+    ap.add_argument("--out", default="bench/out/iql.json")
+    args = ap.parse_args()
+    obs_dim, act_dim = 384 + 768 + 4, 4
+    n_rows = 2_000 if args.quick else args.dataset_size
+    per_call = 10 if args.quick else args.updates_per_call
+    calls = 2 if args.quick else args.calls
+
+    cfg = iql.IQLConfig(batch_size=args.batch, num_critics=args.num_critics)
+    data = synthetic_dataset(jax.random.PRNGKey(0), n_rows, obs_dim, act_dim)
+    state = iql.create(jax.random.PRNGKey(1), obs_dim, act_dim, cfg)
+    t = time.perf_counter()
+    state, m = iql.update_n(state, jax.random.PRNGKey(2), data, per_call)
+    jax.block_until_ready(m)
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    for i in range(calls):
+        state, m = iql.update_n(state, jax.random.PRNGKey(3 + i), data, per_call)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t
+    ups = calls * per_call / dt
+    result = {
+        "device": device_info(), "batch": args.batch, "num_critics": cfg.num_critics,
+        "critics_sampled": cfg.critics_sampled, "hidden_dims": list(cfg.hidden_dims), "obs_dim": obs_dim,
+        "act_dim": act_dim, "dataset_rows": n_rows, "updates_per_call": per_call, "calls": calls,
+        "first_call_s_incl_compile": first, "updates_per_s": ups, "seconds_per_100k_updates": 1e5 / ups,
+        "target_updates_per_s_h100": 2000, "quick": args.quick,
+        "final_critic_loss": float(m["critic_loss"][-1]),
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=2)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
