@@ -100,11 +100,12 @@ def test_episode_end_labels_equal_per_step_rewards(runs):
     # the first inserted episode: rows 0..H-1; frames o_0..o_H are in obs / next_obs
     frames = np.concatenate([np.asarray(buf.obs[:H, E:E + W]), np.asarray(buf.next_obs[H - 1:H, E:E + W])])
     np.testing.assert_allclose(buf.next_obs[:H - 1], buf.obs[1:H])  # contiguous transitions
+    step_fn = jax.jit(lambda f, n: prefix_rewards(params, f, n, jnp.asarray(text[None]), cfg=model_cfg))
     per_step = []
-    for t in range(H):  # what the reward model says right after step t: R(o_0..o_{t+1}, z)
-        pr = prefix_rewards(params, jnp.asarray(frames[None, :t + 2]), jnp.array([t + 2]), jnp.asarray(text[None]),
-                            cfg=model_cfg)
-        per_step.append(float(pr[0, -1]))
+    for t in range(H):  # what the reward model says right after step t, seeing only o_0..o_{t+1}
+        seen = np.zeros_like(frames)
+        seen[:t + 2] = frames[:t + 2]  # future frames zeroed (one compiled shape for all t)
+        per_step.append(float(step_fn(jnp.asarray(seen[None]), jnp.array([t + 2]))[0, t + 1]))
     np.testing.assert_allclose(np.asarray(buf.rewards[:H]), per_step, rtol=1e-5, atol=1e-6)
     assert float(jnp.abs(buf.dones[:192]).sum()) == 0.0  # truncated episodes are not terminal
     assert float(np.std(per_step)) > 0  # a real signal, not a constant
