@@ -30,8 +30,8 @@ MODEL = RewardModelConfig(frame_dim=W, text_dim=E, d_model=32, num_heads=2, num_
 ICFG = iql.IQLConfig(hidden_dims=(32, 32), num_critics=4, batch_size=32)
 SCFG = sac.SACConfig(hidden_dims=(32, 32), num_critics=4, batch_size=32)
 ENV = MetaWorldConfig(render=False, horizon=H)
-CFG = online.OnlineConfig(task="reach", env_steps=192, warm_start_steps=48, num_envs=2, num_workers=0,
-                          eval_every=96, eval_episodes=2, log_every=48, ckpt_every=96, success_bonus=10.0,
+CFG = online.OnlineConfig(task="reach", env_steps=144, warm_start_steps=48, num_envs=2, num_workers=0,
+                          eval_every=72, eval_episodes=2, log_every=48, ckpt_every=72, success_bonus=10.0,
                           replay_capacity=512)
 
 
@@ -77,18 +77,18 @@ def _leaves_close(a, b, atol=1e-5):
 
 def test_end_to_end_reach_smoke(runs):
     s = runs["summary"]
-    assert s["env_step"] == 192 and s["episodes"] == 192 // H  # no success with a random policy: all truncate
-    assert s["updates"] == (192 - 48) // 1  # one SAC update (4 critic steps) per env step after warm start
+    assert s["env_step"] == 144 and s["episodes"] == 144 // H  # no success with a random policy: all truncate
+    assert s["updates"] == (144 - 48) // 1  # one SAC update (4 critic steps) per env step after warm start
     assert set(s["timing"]) >= {"env", "encode", "act", "label", "update", "eval"}
     evals = collect_online_evals([runs["full"]])
-    assert list(evals) == [("reach", 0)] and [e[0] for e in evals[("reach", 0)]] == [0, 96, 192]
+    assert list(evals) == [("reach", 0)] and [e[0] for e in evals[("reach", 0)]] == [0, 72, 144]
     lines = [json.loads(l) for l in open(os.path.join(runs["full"], "metrics.jsonl"))]
     train = [l for l in lines if "perf/env_steps_per_s" in l]
-    assert [l["env_step"] for l in train] == [48, 96, 144, 192]
+    assert [l["env_step"] for l in train] == [48, 96, 144]
     assert all(np.isfinite(l["critic_loss"]) for l in train[1:]) and "time/update_frac" in train[-1]
     assert all("eval/reward_return" in l for l in lines if "eval/success" in l)
     state, cfg = online.load_online_state(runs["full"])
-    assert int(state["replay"].size) == 192 and int(state["sac"].step) == 144
+    assert int(state["replay"].size) == 144 and int(state["sac"].step) == 96
     assert cfg["online_dims"]["frame_encoder"] == f"state-pad-{W}"
 
 
@@ -107,7 +107,7 @@ def test_episode_end_labels_equal_per_step_rewards(runs):
         seen[:t + 2] = frames[:t + 2]  # future frames zeroed (one compiled shape for all t)
         per_step.append(float(step_fn(jnp.asarray(seen[None]), jnp.array([t + 2]))[0, t + 1]))
     np.testing.assert_allclose(np.asarray(buf.rewards[:H]), per_step, rtol=1e-5, atol=1e-6)
-    assert float(jnp.abs(buf.dones[:192]).sum()) == 0.0  # truncated episodes are not terminal
+    assert float(jnp.abs(buf.dones[:144]).sum()) == 0.0  # truncated episodes are not terminal
     assert float(np.std(per_step)) > 0  # a real signal, not a constant
 
     # success: bonus once, on the success step, which is also the only terminal transition
@@ -173,7 +173,7 @@ def test_resume_after_stop_matches_uninterrupted(runs):
         online.train_online("reach", runs["r"], runs["o"], SCFG, CFG, out, progress=False, env_config=ENV)
     done = online.train_online("reach", runs["r"], runs["o"], SCFG, CFG, out, progress=False, env_config=ENV,
                                resume=True)
-    assert done["env_step"] == 192 and done["updates"] == runs["summary"]["updates"]
+    assert done["env_step"] == 144 and done["updates"] == runs["summary"]["updates"]
     a, _ = online.load_online_state(runs["full"])
     b, _ = online.load_online_state(out)
     assert _leaves_close(a["replay"], b["replay"], atol=1e-5)
