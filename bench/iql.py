@@ -45,6 +45,7 @@ def main():
     ap.add_argument("--dataset-size", type=int, default=50_000, help="rows (MetaWorld: 20 tasks x 5 demos x ~100 steps x 5 instructions)")
     ap.add_argument("--updates-per-call", type=int, default=1000)
     ap.add_argument("--calls", type=int, default=5)
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
     obs_dim, act_dim = 384 + 768 + 4, 4
@@ -52,7 +53,7 @@ def main():
     per_call = 10 if args.quick else args.updates_per_call
     calls = 2 if args.quick else args.calls
 
-    cfg = iql.IQLConfig(batch_size=args.batch, num_critics=args.num_critics)
+    cfg = iql.IQLConfig(batch_size=args.batch, num_critics=args.num_critics, compute_dtype=args.dtype)
     data = synthetic_dataset(jax.random.PRNGKey(0), n_rows, obs_dim, act_dim)
     state = iql.create(jax.random.PRNGKey(1), obs_dim, act_dim, cfg)
     t = time.perf_counter()
@@ -70,7 +71,7 @@ def main():
         "critics_sampled": cfg.critics_sampled, "hidden_dims": list(cfg.hidden_dims), "obs_dim": obs_dim,
         "act_dim": act_dim, "dataset_rows": n_rows, "updates_per_call": per_call, "calls": calls,
         "first_call_s_incl_compile": first, "updates_per_s": ups, "seconds_per_100k_updates": 1e5 / ups,
-        "target_updates_per_s_h100": 2000, "quick": args.quick,
+        "target_updates_per_s_h100": 2000, "quick": args.quick, "compute_dtype": args.dtype,
         "final_critic_loss": float(m["critic_loss"][-1]),
     }
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

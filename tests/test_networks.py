@@ -134,3 +134,18 @@ def test_dropout_only_in_training_and_activation_validated():
     assert float(jnp.abs(t1 - t2).max()) > 0
     with pytest.raises(ValueError, match="activation"):
         nets.MLP(hidden_dims=(4,), activation="sigmoidish").init(jax.random.PRNGKey(0), x)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs_close():
+    obs, act = jax.random.normal(jax.random.PRNGKey(0), (16, 6)), jax.random.normal(jax.random.PRNGKey(1), (16, 2))
+    f32 = nets.CriticEnsemble(num_members=3, hidden_dims=(32, 32), layer_norm=True)
+    bf16 = nets.CriticEnsemble(num_members=3, hidden_dims=(32, 32), layer_norm=True, dtype="bfloat16")
+    params = f32.init(jax.random.PRNGKey(2), obs, act)["params"]
+    p_bf = bf16.init(jax.random.PRNGKey(2), obs, act)["params"]
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree_util.tree_leaves(p_bf))
+    q32, q16 = f32.apply({"params": params}, obs, act), bf16.apply({"params": params}, obs, act)
+    assert q16.dtype == jnp.float32
+    np.testing.assert_allclose(q16, q32, atol=0.05 * float(jnp.abs(q32).max()) + 1e-2)
+    assert float(jnp.abs(q16 - q32).max()) > 0  # really computed in lower precision
+    with pytest.raises(ValueError, match="compute dtype"):
+        nets.MLP(hidden_dims=(4,), dtype="float16").init(jax.random.PRNGKey(0), obs)

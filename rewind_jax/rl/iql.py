@@ -70,6 +70,8 @@ class IQLConfig:
     """Dropout rate in the actor trunk (None = off)."""
     critic_dropout_rate: float | None = None
     """Dropout rate in the critic and value trunks (None = off)."""
+    compute_dtype: str = "float32"
+    """Matmul dtype of all networks ("float32" or "bfloat16"); parameters, optimizer and losses stay float32."""
     action_eps: float = nets.ACTION_EPS
     """Dataset actions are clipped into [-1 + eps, 1 - eps] before their tanh-Gaussian log-prob."""
 
@@ -90,6 +92,7 @@ class IQLConfig:
             if not ok:
                 raise ValueError(f"IQLConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
         nets.activation_fn(self.activation)
+        nets.compute_dtype(self.compute_dtype)
 
 
 class IQLState(flax.struct.PyTreeNode):
@@ -104,15 +107,15 @@ class IQLState(flax.struct.PyTreeNode):
 
 
 def actor_module(cfg: IQLConfig, act_dim: int) -> nets.TanhGaussianPolicy:
-    return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm, cfg.actor_dropout_rate)
+    return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm, cfg.actor_dropout_rate, cfg.compute_dtype)
 
 
 def critic_module(cfg: IQLConfig, num_members: int) -> nets.CriticEnsemble:
-    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, cfg.critic_dropout_rate)
+    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, cfg.critic_dropout_rate, cfg.compute_dtype)
 
 
 def value_module(cfg: IQLConfig) -> nets.ValueNet:
-    return nets.ValueNet(cfg.hidden_dims, cfg.activation, cfg.value_layer_norm, cfg.critic_dropout_rate)
+    return nets.ValueNet(cfg.hidden_dims, cfg.activation, cfg.value_layer_norm, cfg.critic_dropout_rate, cfg.compute_dtype)
 
 
 def create(key: jax.Array, obs_dim: int, act_dim: int, cfg: IQLConfig = IQLConfig()) -> IQLState:
@@ -164,7 +167,8 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
     (value_loss, v), g = jax.value_and_grad(value_loss_fn, has_aux=True)(state.value.params)
     value = state.value.apply_gradients(grads=g)
 
-    v_new = value.apply_fn({"params": value.params}, obs)
+    # V_new at s and s' in one pass (fewer kernels; rows are independent)
+    v_new, next_v = jnp.split(value.apply_fn({"params": value.params}, jnp.concatenate([obs, batch["next_obs"]])), 2)
     adv = target_q - v_new
     weights = jnp.minimum(jnp.exp(cfg.temperature * adv), cfg.weight_clip)
 
@@ -176,7 +180,6 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
     (actor_loss, log_prob), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor.params)
     actor = state.actor.apply_gradients(grads=g)
 
-    next_v = value.apply_fn({"params": value.params}, batch["next_obs"])
     td_target = batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * next_v
 
     def critic_loss_fn(params):

@@ -31,6 +31,13 @@ LOG_STD_MAX = 2.0
 ACTION_EPS = 1e-4
 
 
+def compute_dtype(name: str):
+    """Matmul dtype by name: "float32" or "bfloat16"."""
+    if name not in ("float32", "bfloat16"):
+        raise ValueError(f"compute dtype: found {name!r}, expected 'float32' or 'bfloat16'")
+    return jnp.dtype(name)
+
+
 def activation_fn(name: str) -> Callable[[jax.Array], jax.Array]:
     """Look up an activation by name (one of ``ACTIVATIONS``)."""
     if name not in ACTIVATIONS:
@@ -49,20 +56,22 @@ class MLP(nn.Module):
     layer_norm: bool = False
     dropout_rate: float | None = None
     activate_final: bool = True
+    dtype: str = "float32"
+    """Matmul compute dtype ("float32" or "bfloat16"); parameters and LayerNorm stay float32."""
 
     @nn.compact
     def __call__(self, x: jax.Array, training: bool = False) -> jax.Array:
         act = activation_fn(self.activation)
         n = len(self.hidden_dims)
         for i, width in enumerate(self.hidden_dims):
-            x = nn.Dense(width, kernel_init=nn.initializers.xavier_uniform(), name=f"dense_{i}")(x)
+            x = nn.Dense(width, kernel_init=nn.initializers.xavier_uniform(), dtype=compute_dtype(self.dtype), name=f"dense_{i}")(x)
             if i + 1 < n or self.activate_final:
                 if self.dropout_rate:
                     x = nn.Dropout(self.dropout_rate)(x, deterministic=not training)
                 if self.layer_norm:
-                    x = nn.LayerNorm(name=f"norm_{i}")(x)
+                    x = nn.LayerNorm(dtype=jnp.float32, name=f"norm_{i}")(x)
                 x = act(x)
-        return x
+        return x.astype(jnp.float32)
 
 
 class Critic(nn.Module):
@@ -72,11 +81,12 @@ class Critic(nn.Module):
     activation: str = "relu"
     layer_norm: bool = False
     dropout_rate: float | None = None
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, training: bool = False) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="trunk")(x, training)
+        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, dtype=self.dtype, name="trunk")(x, training)
         return nn.Dense(1, kernel_init=nn.initializers.xavier_uniform(), name="head")(x)[..., 0]
 
 
@@ -92,6 +102,7 @@ class CriticEnsemble(nn.Module):
     activation: str = "relu"
     layer_norm: bool = False
     dropout_rate: float | None = None
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, training: bool = False) -> jax.Array:
@@ -103,7 +114,7 @@ class CriticEnsemble(nn.Module):
             out_axes=0,
             axis_size=self.num_members,
         )
-        return members(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="members")(
+        return members(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, self.dtype, name="members")(
             obs, action, training
         )
 
@@ -127,10 +138,11 @@ class ValueNet(nn.Module):
     activation: str = "relu"
     layer_norm: bool = False
     dropout_rate: float | None = None
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, training: bool = False) -> jax.Array:
-        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="trunk")(obs, training)
+        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, dtype=self.dtype, name="trunk")(obs, training)
         return nn.Dense(1, kernel_init=nn.initializers.xavier_uniform(), name="head")(x)[..., 0]
 
 
@@ -147,10 +159,11 @@ class TanhGaussianPolicy(nn.Module):
     activation: str = "relu"
     layer_norm: bool = False
     dropout_rate: float | None = None
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, obs: jax.Array, training: bool = False) -> tuple[jax.Array, jax.Array]:
-        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, name="trunk")(obs, training)
+        x = MLP(self.hidden_dims, self.activation, self.layer_norm, self.dropout_rate, dtype=self.dtype, name="trunk")(obs, training)
         mean = nn.Dense(self.act_dim, kernel_init=nn.initializers.xavier_uniform(), name="mean")(x)
         log_std = nn.Dense(self.act_dim, kernel_init=nn.initializers.xavier_uniform(), name="log_std")(x)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)

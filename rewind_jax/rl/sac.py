@@ -60,6 +60,8 @@ class SACConfig:
     """Discount factor."""
     tau: float = 0.005
     """Polyak rate of the target critics."""
+    compute_dtype: str = "float32"
+    """Matmul dtype of actor and critics ("float32" or "bfloat16"); parameters and losses stay float32."""
     kl_alpha: float | None = None
     """If set, regularise toward the prior (pre-trained) policy with weight alpha instead of the entropy
     bonus (paper §8: alpha 10 or 20); the temperature is then not used or learned."""
@@ -82,6 +84,7 @@ class SACConfig:
             if not ok:
                 raise ValueError(f"SACConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
         nets.activation_fn(self.activation)
+        nets.compute_dtype(self.compute_dtype)
 
 
 class SACState(flax.struct.PyTreeNode):
@@ -101,11 +104,11 @@ def _temperature_apply(variables) -> jax.Array:
 
 
 def actor_module(cfg: SACConfig, act_dim: int) -> nets.TanhGaussianPolicy:
-    return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm)
+    return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm, dtype=cfg.compute_dtype)
 
 
 def critic_module(cfg: SACConfig, num_members: int) -> nets.CriticEnsemble:
-    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm)
+    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, dtype=cfg.compute_dtype)
 
 
 def _copy(tree):
