@@ -57,6 +57,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small batch and few steps (CPU smoke run)")
     ap.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"])
     ap.add_argument("--steps-per-call", type=int, default=20)
+    ap.add_argument("--dropout-rng", default="rbg", choices=["rbg", "threefry"])
     ap.add_argument("--out", default="bench/out/reward_train.json")
     args = ap.parse_args()
 
@@ -65,7 +66,8 @@ def main():
     spc = 2 if args.quick else args.steps_per_call
     reps = 2 if args.quick else 5
     sampler = ClipSamplerConfig(batch_size=batch)
-    train_cfg = RewardTrainConfig(steps=100_000, compute_dtype=args.dtype, steps_per_call=spc)
+    train_cfg = RewardTrainConfig(steps=100_000, compute_dtype=args.dtype, steps_per_call=spc,
+                                  dropout_rng=args.dropout_rng)
     # MetaWorld-like target data (20 tasks x 5 demos x ~32 frames) and an OXE-like store.
     target = synthetic_store(num_tasks=20, demos_per_task=5, min_length=32, max_length=32,
                              frame_dim=model.frame_dim, text_dim=model.text_dim, instructions_per_task=5)
@@ -73,6 +75,7 @@ def main():
                           max_length=16, frame_dim=model.frame_dim, text_dim=model.text_dim,
                           instructions_per_task=1, task_prefix="oxe")
     results = {"device": device_info(), "batch": batch, "rows_per_step": 2 * batch, "frames": 16,
+               "dropout_rng": args.dropout_rng,
                "params": None, "steps_per_call": spc, "runs": []}
     for with_oxe in (False, True):
         tr = RewardTrainer(model, sampler, train_cfg, target, oxe if with_oxe else None)
@@ -93,7 +96,7 @@ def main():
         ca = ca[0] if isinstance(ca, (list, tuple)) else ca
         flops = float(ca.get("flops", float("nan"))) if ca else float("nan")
         results["runs"].append({"mode": "end_to_end", "oxe_mix": with_oxe,
-                                "steps_per_s": spc / t_call, "flops_per_step": flops})
+                                "steps_per_s": spc / t_call, "xla_cost_analysis_flops": flops})
 
     # The step alone: one pre-sampled batch, repeated (no sampling in the timed call).
     tr = RewardTrainer(model, sampler, train_cfg, target, None)
@@ -116,8 +119,14 @@ def main():
     t_step = timed(run_step, reps)
     results["runs"].append({"mode": "step_only", "oxe_mix": False, "steps_per_s": spc / t_step})
     pk = peak_flops(results["device"]["device_kind"], results["dtype"])
+    # Model FLOPs per step: 6 * params * tokens (forward + backward of the dense layers) plus attention
+    # scores/values (4 * rows * layers * tokens^2 * d_model, x3 for backward); XLA's cost analysis misses
+    # cuBLAS calls on GPU, so it is recorded but not used.
+    tokens = 2 * batch * 17
+    attn = 3 * 4 * (2 * batch) * model.num_layers * 17 * 17 * model.d_model
+    f = 6 * results["params"] * tokens + attn
+    results["model_flops_per_step"] = f
     for r in results["runs"]:
-        f = r.get("flops_per_step") or results["runs"][0]["flops_per_step"]
         r["achieved_tflops"] = f * r["steps_per_s"] / 1e12
         r["mfu"] = (f * r["steps_per_s"] / pk) if pk else None
     results["peak_flops_assumed"] = pk

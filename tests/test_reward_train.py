@@ -129,7 +129,8 @@ m = RewardModelConfig(frame_dim=16, text_dim=8, d_model=32, num_heads=2, num_lay
 store = synthetic_store(frame_dim=16, text_dim=8, num_tasks=4, demos_per_task=3, min_length=8, max_length=24)
 out = {}
 for n in (1, 4):
-    t = RewardTrainer(m, ClipSamplerConfig(batch_size=32), RewardTrainConfig(steps=6), store,
+    # threefry dropout masks do not depend on the sharding (rbg ones may)
+    t = RewardTrainer(m, ClipSamplerConfig(batch_size=32), RewardTrainConfig(steps=6, dropout_rng="threefry"), store,
                       mesh=parallel.make_mesh(n))
     s, met = t.train(t.init_state(), 6)
     out[n] = ([np.asarray(x).ravel().tolist() for x in jax.tree_util.tree_leaves(s.params)], met,

@@ -56,6 +56,9 @@ class RewardTrainConfig:
     """Held-out metric that selects the 'best' checkpoint (higher is better)."""
     num_devices: int | None = None
     """Devices in the data-parallel mesh (None = all)."""
+    dropout_rng: Literal["rbg", "threefry"] = "rbg"
+    """PRNG behind the dropout masks: 'rbg' is much cheaper on GPUs (the masks are ~0.5G random values
+    per paper-size step); 'threefry' gives masks that are identical under any sharding of the batch."""
     seed: int = 0
     """PRNG seed of initialisation and sampling."""
 
@@ -128,9 +131,16 @@ def _update(setup: _Setup, state: RewardTrainState, batch, rng, k_drop):
     return state.replace(step=state.step + 1, params=params, opt_state=opt_state, rng=rng), metrics
 
 
+def _dropout_key(setup: _Setup, key):
+    if setup.train_cfg.dropout_rng == "rbg":
+        return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+    return key
+
+
 def _step(setup: _Setup, state: RewardTrainState, target, oxe):
     """Sample a batch on device, then one gradient step."""
     rng, k_batch, k_drop = jax.random.split(state.rng, 3)
+    k_drop = _dropout_key(setup, k_drop)
     batch = _shard_batch(setup, sample_batch(k_batch, target, oxe, cfg=setup.sampler_cfg))
     return _update(setup, state, batch, rng, k_drop)
 
