@@ -14,7 +14,10 @@ from rewind_jax.reward.model import RewardModelConfig
 from rewind_jax.reward.labeling import LabelConfig
 from rewind_jax.reward.trainer import RewardTrainConfig
 from rewind_jax.rl.iql import IQLConfig
+from rewind_jax.envs.metaworld import MetaWorldConfig
 from rewind_jax.rl.offline import OfflineConfig
+from rewind_jax.rl.online import OnlineConfig
+from rewind_jax.rl.sac import SACConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +81,14 @@ class Config:
     """Offline IQL hyper-parameters."""
     offline: OfflineConfig = OfflineConfig()
     """Offline loop: steps, labelling, checkpoints."""
+    offline_ckpt: str | None = None
+    """Offline (IQL) run folder whose actor and critics start the online phase."""
+    sac: SACConfig = SACConfig()
+    """Online SAC hyper-parameters (network sizes must match the offline run)."""
+    online: OnlineConfig = OnlineConfig()
+    """Online loop: task, env steps, warm start, reward source, evaluation, checkpoints."""
+    env: MetaWorldConfig = MetaWorldConfig()
+    """MetaWorld environment (camera, rendering, horizon, seed ranges)."""
 
 
 def _tiny() -> Config:
@@ -91,6 +102,10 @@ def _tiny() -> Config:
         iql=IQLConfig(hidden_dims=(64, 64), num_critics=4, batch_size=64),
         offline=OfflineConfig(steps=2000, updates_per_call=250, log_every=250, ckpt_every=1000,
                               label=LabelConfig(success_bonus=10.0)),
+        sac=SACConfig(hidden_dims=(64, 64), num_critics=4, batch_size=64),
+        online=OnlineConfig(task="reach-wall", env_steps=2000, warm_start_steps=500, num_envs=2,
+                            eval_every=1000, eval_episodes=2, log_every=250, ckpt_every=1000),
+        env=MetaWorldConfig(render=False),
     )
 
 

@@ -77,6 +77,17 @@ def run_offline(cfg: configs.Config) -> dict:
     return summary
 
 
+def run_online(cfg: configs.Config) -> dict:
+    from rewind_jax.checkpoint import config_to_json
+    from rewind_jax.rl.online import train_online
+
+    summary = train_online(cfg.online.task, cfg.reward_ckpt, cfg.offline_ckpt, cfg.sac, cfg.online, cfg.out,
+                           resume=cfg.resume, run_config=config_to_json(cfg), progress=cfg.progress,
+                           env_config=cfg.env, log_backend=cfg.log_backend)
+    print(summary)
+    return summary
+
+
 def main(argv: list[str] | None = None):
     cfg = parse(sys.argv[1:] if argv is None else argv)
     if cfg.phase == "reward":
@@ -85,7 +96,11 @@ def main(argv: list[str] | None = None):
         if cfg.reward_ckpt is None and not cfg.resume:
             raise SystemExit("--phase offline needs --reward-ckpt RUN_DIR (a reward run folder)")
         return run_offline(cfg)
-    raise SystemExit(f"--phase {cfg.phase}: not built yet")
+    if cfg.phase == "online":
+        if cfg.offline_ckpt is None and not cfg.resume:
+            raise SystemExit("--phase online needs --offline-ckpt RUN_DIR (an offline run folder)")
+        return run_online(cfg)
+    raise SystemExit(f"--phase {cfg.phase}: unknown phase")
 
 
 if __name__ == "__main__":

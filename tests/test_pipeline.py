@@ -1,0 +1,44 @@
+"""The whole ReWiND chain, small: MetaWorld demos -> state encoder -> reward -> offline -> online -> eval."""
+
+import dataclasses
+import json
+import os
+
+from rewind_jax.data.clips import ClipSamplerConfig
+from rewind_jax.pipeline import PipelineConfig, run_pipeline
+from rewind_jax.reward.model import RewardModelConfig
+from rewind_jax.reward.trainer import RewardTrainConfig
+from rewind_jax.rl.iql import IQLConfig
+from rewind_jax.rl.offline import OfflineConfig
+from rewind_jax.rl.online import OnlineConfig
+from rewind_jax.rl.sac import SACConfig
+
+
+def test_pipeline_end_to_end(tmp_path):
+    cfg = PipelineConfig(
+        train_tasks=("reach", "button-press"), eval_tasks=("reach-wall",), online_task="reach-wall",
+        demos_per_task=2, state_width=48, workers=1,
+        model=RewardModelConfig(frame_dim=48, text_dim=384, d_model=32, num_heads=2, num_layers=1, ff_dim=64,
+                                head_dim=16),
+        sampler=ClipSamplerConfig(batch_size=32),
+        reward=RewardTrainConfig(steps=40, eval_every=20, log_every=20, steps_per_call=20),
+        iql=IQLConfig(hidden_dims=(32, 32), num_critics=2, batch_size=64),
+        offline=dataclasses.replace(PipelineConfig().offline, steps=100, updates_per_call=50, log_every=50,
+                                    ckpt_every=100),
+        sac=SACConfig(hidden_dims=(32, 32), num_critics=2, batch_size=64),
+        online=OnlineConfig(env_steps=200, warm_start_steps=100, num_envs=2, num_workers=0, eval_every=200,
+                            eval_episodes=1, log_every=100, ckpt_every=200),
+    )
+    s = run_pipeline(cfg, str(tmp_path), progress=False)
+    assert s["generate"]["train_demos"]["reach"]["demo"] == 2
+    assert s["online"]["env_step"] == 200 and s["online"]["updates"] > 0
+    assert s["offline"]["step"] == 100
+    m = json.load(open(tmp_path / "reward" / "eval" / "metrics.json"))
+    assert "eval" in json.dumps(m)
+    for png in ("eval_confusion.png", "train_confusion.png"):
+        with open(tmp_path / "reward" / "eval" / png, "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    assert os.path.exists(tmp_path / "online" / "curves" / "learning_curves.png")
+    # a second call finds every stage done and only re-evaluates
+    again = run_pipeline(cfg, str(tmp_path), progress=False)
+    assert "reward" not in again and "offline" not in again and "online" not in again
