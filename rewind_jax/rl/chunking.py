@@ -1,0 +1,120 @@
+"""Temporal ensembling of action chunks at rollout (REFERENCE.md §8), following ACT (Zhao et al. 2023).
+
+At every control step the chunked policy predicts the next H actions. The action executed at step t is
+the weighted mean of every still-valid prediction for step t, i.e. entry k of the chunk predicted k
+steps ago, for k = 0 .. min(steps so far, H) - 1. Weights are w_i = exp(-m * i) where **i = 0 is the
+OLDEST prediction** (ACT's convention: ``exp_weights = np.exp(-k * np.arange(n))`` over predictions
+ordered oldest first), normalised to sum to 1. Larger m favours older predictions more strongly; the
+paper uses m = 0.1 for grasping tasks and 0.01 otherwise. No action sampling: chunks are deterministic
+policy outputs (tanh of the mean).
+
+Two forms: ``TemporalEnsembler`` (numpy, one env, for a host-side robot loop) and the pure functional
+``ensemble_init`` / ``ensemble_add`` / ``ensemble_action`` / ``ensemble_reset`` over an
+``EnsembleState`` with a leading env axis (jittable, for batched envs). Both give the same numbers.
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+GRASP_M = 0.1
+"""Ensembling rate m for grasping tasks (paper §8)."""
+DEFAULT_M = 0.01
+"""Ensembling rate m for every other task."""
+
+
+def ensemble_rate(grasping: bool) -> float:
+    """The paper's per-task ensembling rate m: 0.1 for grasping tasks, 0.01 otherwise."""
+    return GRASP_M if grasping else DEFAULT_M
+
+
+def _check(chunk_len: int, act_dim: int, m: float) -> None:
+    for name, v in (("chunk_len", chunk_len), ("act_dim", act_dim)):
+        if int(v) < 1:
+            raise ValueError(f"temporal ensembling {name}: found {v}, expected >= 1")
+    if not np.isfinite(m) or m < 0:
+        raise ValueError(f"temporal ensembling m: found {m}, expected a finite number >= 0")
+
+
+class TemporalEnsembler:
+    """One env's temporal ensembler (numpy). Per control step: ``add(chunk)`` then ``action()``.
+
+    ``add`` takes the chunk (H, A) the policy predicted at the current step and advances to that step;
+    ``action()`` returns the (A,) weighted mean over the predictions for the current step (oldest
+    prediction has weight exp(0), the next exp(-m), ...; ACT's convention). ``reset()`` at episode start.
+    """
+
+    def __init__(self, chunk_len: int, act_dim: int, m: float):
+        _check(chunk_len, act_dim, m)
+        self.chunk_len, self.act_dim, self.m = int(chunk_len), int(act_dim), float(m)
+        self.reset()
+
+    def reset(self) -> None:
+        # chunks[k] = chunk predicted k steps ago (k = 0 newest); only the first `count` are valid
+        self._chunks = np.zeros((self.chunk_len, self.chunk_len, self.act_dim), np.float64)
+        self.count = 0
+
+    def add(self, chunk) -> None:
+        chunk = np.asarray(chunk, np.float64)
+        if chunk.shape != (self.chunk_len, self.act_dim):
+            raise ValueError(f"chunk: found shape {chunk.shape}, expected ({self.chunk_len}, {self.act_dim})")
+        self._chunks = np.concatenate([chunk[None], self._chunks[:-1]], axis=0)
+        self.count = min(self.count + 1, self.chunk_len)
+
+    def predictions(self) -> np.ndarray:
+        """The valid predictions for the current step, OLDEST first: (n, A) with n = min(steps, H)."""
+        k = np.arange(self.count)[::-1]  # age, oldest first
+        return self._chunks[k, k]
+
+    def action(self) -> np.ndarray:
+        if self.count == 0:
+            raise RuntimeError("TemporalEnsembler.action(): no chunk added since reset(); call add(chunk) first")
+        preds = self.predictions()
+        w = np.exp(-self.m * np.arange(len(preds)))
+        return (w[:, None] * preds).sum(0) / w.sum()
+
+
+class EnsembleState(flax.struct.PyTreeNode):
+    """Batched ensembler state: chunks (N, H, H, A), chunks[n, k] predicted k steps ago; count (N,) int32."""
+
+    chunks: jax.Array
+    count: jax.Array
+
+
+def ensemble_init(num_envs: int, chunk_len: int, act_dim: int) -> EnsembleState:
+    """Empty state for ``num_envs`` envs (every env starts as if just reset)."""
+    _check(chunk_len, act_dim, 0.0)
+    return EnsembleState(
+        chunks=jnp.zeros((num_envs, chunk_len, chunk_len, act_dim), jnp.float32),
+        count=jnp.zeros((num_envs,), jnp.int32),
+    )
+
+
+def ensemble_add(state: EnsembleState, chunks: jax.Array) -> EnsembleState:
+    """Record the chunks (N, H, A) predicted at the current step of every env; advances one step."""
+    h = state.chunks.shape[1]
+    new = jnp.concatenate([chunks.astype(jnp.float32)[:, None], state.chunks[:, :-1]], axis=1)
+    return EnsembleState(chunks=new, count=jnp.minimum(state.count + 1, h))
+
+
+def ensemble_action(state: EnsembleState, m: float) -> jax.Array:
+    """Ensembled actions (N, A) for the current step; w_i = exp(-m i), i = 0 the oldest valid prediction.
+
+    An env with no chunk since its reset gets zeros.
+    """
+    h = state.chunks.shape[1]
+    age = jnp.arange(h)
+    preds = state.chunks[:, age, age]  # (N, H, A): prediction of age k for the current step
+    count = state.count[:, None]
+    valid = age[None] < count
+    i = count - 1 - age[None]  # rank from the oldest valid prediction
+    w = jnp.where(valid, jnp.exp(-m * i.astype(jnp.float32)), 0.0)
+    return (w[..., None] * preds).sum(1) / jnp.maximum(w.sum(1), 1e-30)[:, None]
+
+
+def ensemble_reset(state: EnsembleState, mask: jax.Array) -> EnsembleState:
+    """Forget the history of the envs where ``mask`` (N,) is True (their episodes restarted)."""
+    return state.replace(count=jnp.where(mask, 0, state.count))
