@@ -26,12 +26,12 @@ def test_pipeline_end_to_end(tmp_path):
         offline=dataclasses.replace(PipelineConfig().offline, steps=100, updates_per_call=50, log_every=50,
                                     ckpt_every=100),
         sac=SACConfig(hidden_dims=(32, 32), num_critics=2, batch_size=64),
-        online=OnlineConfig(env_steps=200, warm_start_steps=100, num_envs=2, num_workers=0, eval_every=200,
-                            eval_episodes=1, log_every=100, ckpt_every=200),
+        online=OnlineConfig(env_steps=400, warm_start_steps=100, num_envs=2, num_workers=0, eval_every=400,
+                            eval_episodes=1, log_every=100, ckpt_every=400),
     )
     s = run_pipeline(cfg, str(tmp_path), progress=False)
     assert s["generate"]["train_demos"]["reach"]["demo"] == 2
-    assert s["online"]["env_step"] == 200 and s["online"]["updates"] > 0
+    assert s["online"]["env_step"] == 400 and s["online"]["updates"] > 0  # episodes end at 128 steps
     assert s["offline"]["step"] == 100
     m = json.load(open(tmp_path / "reward" / "eval" / "metrics.json"))
     assert "eval" in json.dumps(m)

@@ -158,11 +158,13 @@ def test_cli_tiny_help_and_run(tmp_path):
     assert "Gradient steps" in h.stdout  # field docstrings reach --help
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "train.py", "--preset", "tiny", "--out", str(out), "--reward.steps", "20",
-                        "--reward.eval-every", "10", "--no-progress"],
+                        "--reward.eval-every", "10", "--no-progress", "--model.num-layers", "1",
+                        "--sampler.batch-size", "16"],
                        capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     cfg = json.load(open(out / "config.json"))
     assert cfg["preset"] == "tiny" and cfg["reward"]["steps"] == 20 and cfg["model"]["d_model"] == 64
+    assert cfg["model"]["num_layers"] == 1 and cfg["sampler"]["batch_size"] == 16
     assert sorted(os.listdir(out / "checkpoints" / "last")) == ["20"]
     bad = subprocess.run([sys.executable, "train.py", "--preset", "tiny", "--data.train", str(tmp_path / "nope.h5"),
                           "--out", str(tmp_path / "x")], capture_output=True, text=True, cwd=ROOT, timeout=300)
