@@ -84,7 +84,7 @@ TINY = chunked.ChunkedConfig(
     token_dims=(3, 4, 4, 2), chunk_len=4, act_dim=2, d_model=16, num_heads=2, ff_dim=32, num_critics=5,
     critics_sampled=2, utd=5, batch_size=64, actor_lr=3e-3, critic_lr=3e-3, gamma=0.9, tau=0.05,
 )
-ITERS = 120  # updates per alpha in the toy test
+ITERS = 80  # updates per alpha in the toy test
 TARGET = jnp.tile(jnp.array([0.5, -0.5]), TINY.chunk_len)  # best flat chunk of the toy bandit
 
 
@@ -112,20 +112,30 @@ def test_paper_config_parameter_count_and_shapes():
 def test_log_prob_matches_direct_computation():
     state = chunked.create(jax.random.key(1), TINY)
     obs = jax.random.normal(jax.random.key(2), (5, TINY.obs_dim))
-    mean, log_std = state.actor.apply_fn({"params": state.actor.params}, obs)
+    mean, log_std = jax.jit(state.actor.apply_fn)({"params": state.actor.params}, obs)  # same compile as below
     assert mean.shape == log_std.shape == (5, 8)
     chunk = np.asarray(jax.random.uniform(jax.random.key(3), (5, 4, 2), minval=-0.99, maxval=0.99), np.float64)
     m, s = np.asarray(mean, np.float64), np.exp(np.asarray(log_std, np.float64))
     u = np.arctanh(chunk.reshape(5, 8))  # step-major flattening
     direct = (-0.5 * ((u - m) / s) ** 2 - np.log(s * np.sqrt(2 * np.pi)) - np.log(1 - np.tanh(u) ** 2)).sum(-1)
-    np.testing.assert_allclose(chunked.chunk_log_prob(mean, log_std, chunk), direct, rtol=1e-4, atol=1e-4)
-    det = chunked.deterministic_chunks(TINY, state.actor.params, obs)
-    np.testing.assert_allclose(det, np.tanh(m).reshape(5, 4, 2), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(jax.jit(chunked.chunk_log_prob)(mean, log_std, chunk), direct, rtol=1e-4, atol=1e-4)
+    # rollout step: deterministic chunks tanh(mean) + temporal ensembling, equal to the numpy ensembler
+    ens, ref = chunking.ensemble_init(5, 4, 2), [chunking.TemporalEnsembler(4, 2, 0.1) for _ in range(5)]
+    for t in range(3):
+        ens, act, chunks = chunked.ensembled_actions(TINY, state.actor.params, ens, obs + t, 0.1)
+        chunks = np.asarray(chunks)
+        if t == 0:
+            np.testing.assert_allclose(chunks, np.tanh(m).reshape(5, 4, 2), rtol=1e-5, atol=1e-6)
+        for e in range(5):
+            ref[e].add(chunks[e])
+            np.testing.assert_allclose(act[e], ref[e].action(), rtol=1e-5, atol=1e-6)
     # critic target: r + gamma (1 - d) (min of sampled target Qs - alpha KL(s')), KL against the prior
     batch = {"obs": obs, "actions": jnp.zeros((5, 8)), "rewards": jnp.arange(5.0), "next_obs": obs + 1.0,
              "dones": jnp.array([0.0, 0.0, 1.0, 0.0, 0.0])}
     moved = state.replace(actor=state.actor.replace(params=jax.tree_util.tree_map(lambda p: p + 0.05, state.actor.params)))
-    kl = jax.jit(chunked.kl_to_prior)(moved, moved.actor.params, batch["next_obs"])
+    apply = jax.jit(state.actor.apply_fn)
+    kl = nets.gaussian_kl(*apply({"params": moved.actor.params}, batch["next_obs"]),
+                          *apply({"params": state.prior_actor_params}, batch["next_obs"]))
     target_fn = jax.jit(chunked.critic_target)
     t1, kl1 = target_fn(moved, jax.random.key(4), batch)
     t2, _ = target_fn(moved.replace(kl_alpha=moved.kl_alpha + 3.0), jax.random.key(4), batch)

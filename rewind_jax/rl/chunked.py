@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import optax
 from flax.training.train_state import TrainState
 
+from rewind_jax.rl import chunking
 from rewind_jax.rl import networks as nets
 from rewind_jax.rl.replay import ROW_KEYS
 
@@ -286,6 +287,17 @@ def deterministic_chunks(cfg: ChunkedConfig, actor_params, obs: jax.Array) -> ja
     """Rollout chunks (B, H, A) = tanh(mean(obs)): no action sampling at rollout (paper §8)."""
     mean, _ = policy_module(cfg).apply({"params": actor_params}, obs)
     return jnp.tanh(mean).reshape(obs.shape[:-1] + (cfg.chunk_len, cfg.act_dim))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def ensembled_actions(cfg: ChunkedConfig, actor_params, ens: chunking.EnsembleState, obs: jax.Array,
+                      m: float) -> tuple[chunking.EnsembleState, jax.Array, jax.Array]:
+    """One rollout step for N envs: predict chunks for obs (N, O), add them to the temporal ensemble,
+    return (new ensemble state, executed actions (N, A), chunks (N, H, A) to store as the transitions'
+    actions). m: the task's ensembling rate (0.1 / 0.01)."""
+    chunks = deterministic_chunks(cfg, actor_params, obs)
+    ens = chunking.ensemble_add(ens, chunks)
+    return ens, chunking.ensemble_action(ens, m), chunks
 
 
 class ChunkedSACState(flax.struct.PyTreeNode):
