@@ -15,8 +15,10 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
+from _common import device_info
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,10 +31,6 @@ from rewind_jax.reward.trainer import RewardTrainConfig, RewardTrainer, _step, _
 PEAK = {"H100": {"bfloat16": 989e12, "float32": 494e12}, "H200": {"bfloat16": 989e12, "float32": 494e12}}
 
 
-def device_info():
-    d = jax.devices()[0]
-    return {"platform": d.platform, "device_kind": d.device_kind, "num_devices": jax.device_count(),
-            "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
 
 
 def peak_flops(kind: str, dtype: str):

@@ -16,17 +16,15 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
+from _common import device_info
 import jax.numpy as jnp
 
 from rewind_jax.rl import replay, sac
 
 
-def device_info():
-    d = jax.devices()[0]
-    return {"platform": d.platform, "device_kind": d.device_kind, "num_devices": jax.device_count(),
-            "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
 
 
 def main():

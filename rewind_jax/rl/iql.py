@@ -106,14 +106,17 @@ class IQLState(flax.struct.PyTreeNode):
     config: IQLConfig = flax.struct.field(pytree_node=False)
 
 
+@functools.lru_cache(maxsize=None)
 def actor_module(cfg: IQLConfig, act_dim: int) -> nets.TanhGaussianPolicy:
     return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm, cfg.actor_dropout_rate, cfg.compute_dtype)
 
 
+@functools.lru_cache(maxsize=None)
 def critic_module(cfg: IQLConfig, num_members: int) -> nets.CriticEnsemble:
     return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, cfg.critic_dropout_rate, cfg.compute_dtype)
 
 
+@functools.lru_cache(maxsize=None)
 def value_module(cfg: IQLConfig) -> nets.ValueNet:
     return nets.ValueNet(cfg.hidden_dims, cfg.activation, cfg.value_layer_norm, cfg.critic_dropout_rate, cfg.compute_dtype)
 
@@ -129,14 +132,12 @@ def create(key: jax.Array, obs_dim: int, act_dim: int, cfg: IQLConfig = IQLConfi
     actor = actor_module(cfg, act_dim)
     critic = critic_module(cfg, cfg.num_critics)
     value = value_module(cfg)
-    actor_lr = (
-        optax.cosine_decay_schedule(cfg.lr, cfg.actor_cosine_decay_steps) if cfg.actor_cosine_decay_steps else cfg.lr
-    )
     critic_params = critic.init(k_critic, obs, act)["params"]
     return IQLState(
-        actor=TrainState.create(apply_fn=actor.apply, params=actor.init(k_actor, obs)["params"], tx=optax.adam(actor_lr)),
-        critic=TrainState.create(apply_fn=critic.apply, params=critic_params, tx=optax.adam(cfg.lr)),
-        value=TrainState.create(apply_fn=value.apply, params=value.init(k_value, obs)["params"], tx=optax.adam(cfg.lr)),
+        actor=nets.new_train_state(actor.apply, actor.init(k_actor, obs)["params"],
+                                   nets.cached_adam(cfg.lr, cfg.actor_cosine_decay_steps)),
+        critic=nets.new_train_state(critic.apply, critic_params, nets.cached_adam(cfg.lr)),
+        value=nets.new_train_state(value.apply, value.init(k_value, obs)["params"], nets.cached_adam(cfg.lr)),
         # a separate buffer: the state is donated, and one buffer may not be donated twice
         target_critic_params=jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), critic_params),
         step=jnp.zeros((), jnp.int32),

@@ -7,12 +7,15 @@ params), so `subsample_members` can pick k of N members by indexing that axis.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "relu": nn.relu,
@@ -222,3 +225,17 @@ def deterministic_actions(actor, obs: jax.Array) -> jax.Array:
     """Deterministic actions tanh(mean(obs)), (B, A), from an actor TrainState."""
     mean, _ = actor.apply_fn({"params": actor.params}, obs)
     return jnp.tanh(mean)
+
+
+# jit caches key on a TrainState's static fields (apply_fn, tx) by equality: a fresh optax.adam or a
+# bound method of a fresh module never compares equal, so every new state would recompile the update.
+@functools.lru_cache(maxsize=None)
+def cached_adam(lr: float, cosine_decay_steps: int | None = None) -> optax.GradientTransformation:
+    """optax.adam(lr) (optionally with a cosine decay to 0), one object per setting."""
+    return optax.adam(optax.cosine_decay_schedule(lr, cosine_decay_steps) if cosine_decay_steps else lr)
+
+
+def new_train_state(apply_fn, params, tx) -> TrainState:
+    """TrainState whose step is an int32 array from the start (a Python int would compile twice)."""
+    return TrainState(step=jnp.zeros((), jnp.int32), apply_fn=apply_fn, params=params, tx=tx,
+                      opt_state=tx.init(params))

@@ -103,10 +103,12 @@ def _temperature_apply(variables) -> jax.Array:
     return jnp.exp(variables["params"]["log_temperature"])
 
 
+@functools.lru_cache(maxsize=None)
 def actor_module(cfg: SACConfig, act_dim: int) -> nets.TanhGaussianPolicy:
     return nets.TanhGaussianPolicy(act_dim, cfg.hidden_dims, cfg.activation, cfg.actor_layer_norm, dtype=cfg.compute_dtype)
 
 
+@functools.lru_cache(maxsize=None)
 def critic_module(cfg: SACConfig, num_members: int) -> nets.CriticEnsemble:
     return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, dtype=cfg.compute_dtype)
 
@@ -168,9 +170,9 @@ def create(
         target = _copy(fresh_critic)
     temp = {"log_temperature": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32))}
     return SACState(
-        actor=TrainState.create(apply_fn=actor.apply, params=fresh_actor, tx=optax.adam(cfg.actor_lr)),
-        critic=TrainState.create(apply_fn=critic.apply, params=fresh_critic, tx=optax.adam(cfg.critic_lr)),
-        temperature=TrainState.create(apply_fn=_temperature_apply, params=temp, tx=optax.adam(cfg.temperature_lr)),
+        actor=nets.new_train_state(actor.apply, fresh_actor, nets.cached_adam(cfg.actor_lr)),
+        critic=nets.new_train_state(critic.apply, fresh_critic, nets.cached_adam(cfg.critic_lr)),
+        temperature=nets.new_train_state(_temperature_apply, temp, nets.cached_adam(cfg.temperature_lr)),
         target_critic_params=target,
         prior_actor_params=_copy(fresh_actor) if cfg.kl_alpha is not None else None,
         step=jnp.zeros((), jnp.int32),
