@@ -90,6 +90,8 @@ def run_online(cfg: configs.Config) -> dict:
 
 def main(argv: list[str] | None = None):
     cfg = parse(sys.argv[1:] if argv is None else argv)
+    from rewind_jax.distributed import maybe_initialize
+    maybe_initialize()  # multi-host runs: JAX_COORDINATOR_ADDRESS etc. (docs/multihost.md); else a no-op
     if cfg.phase == "reward":
         return run_reward(cfg)
     if cfg.phase == "offline":
