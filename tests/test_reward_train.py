@@ -169,3 +169,38 @@ def test_cli_tiny_help_and_run(tmp_path):
     bad = subprocess.run([sys.executable, "train.py", "--preset", "tiny", "--data.train", str(tmp_path / "nope.h5"),
                           "--out", str(tmp_path / "x")], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert bad.returncode != 0 and "nope.h5 does not exist" in bad.stderr
+
+
+_SAVE_SHARDED = r"""
+import json, sys
+import jax, numpy as np
+jax.config.update("jax_default_matmul_precision", "highest")
+from rewind_jax.data.clips import ClipSamplerConfig
+from rewind_jax.data.synthetic import synthetic_store
+from rewind_jax.reward.model import RewardModelConfig, prefix_rewards
+from rewind_jax.reward.trainer import RewardTrainConfig, RewardTrainer, load_reward_checkpoint, train_reward
+assert len(jax.devices()) == 4
+m = RewardModelConfig(frame_dim=16, text_dim=8, d_model=32, num_heads=2, num_layers=1, ff_dim=64, head_dim=16)
+store = synthetic_store(frame_dim=16, text_dim=8, num_tasks=4, demos_per_task=3, min_length=8, max_length=24)
+train_reward(m, ClipSamplerConfig(batch_size=32), RewardTrainConfig(steps=4, eval_every=4, log_every=2,
+             steps_per_call=2), store, sys.argv[1], progress=False)  # state replicated over the 4-device mesh
+params, cfg, _ = load_reward_checkpoint(sys.argv[1], "last")
+frames, lengths = store.padded()
+r = prefix_rewards(params, frames, lengths, store.instructions[store.instr_start[store.traj_task]], cfg=cfg)
+json.dump(np.asarray(r).tolist(), sys.stdout)
+"""
+
+
+def test_checkpoint_from_a_4_device_mesh_restores_on_1_device(stores, tmp_path):
+    # The same mechanism a GPU -> CPU restore relies on: saved trees carry no device placement.
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    r = subprocess.run([sys.executable, "-c", _SAVE_SHARDED, str(tmp_path / "run")], capture_output=True,
+                       text=True, env=env, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    expected = np.array(json.loads(r.stdout))
+    assert len(jax.devices()) == 1
+    params, cfg, _ = load_reward_checkpoint(str(tmp_path / "run"), "last")
+    train = stores[0]
+    frames, lengths = train.padded()
+    got = prefix_rewards(params, frames, lengths, train.instructions[train.instr_start[train.traj_task]], cfg=cfg)
+    np.testing.assert_allclose(np.asarray(got), expected, atol=1e-5)
