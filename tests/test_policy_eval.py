@@ -48,6 +48,8 @@ def test_offline_and_online_runs_evaluate_alike(runs):
     assert off["seeds"] == [ENV.eval_seeds[0] + j for j in range(3)]
     assert off["lengths"] == [H] * 3 and off["success_rate"] == 0.0  # untrained policy: truncated episodes
     assert len(off["reward_returns"]) == 3 and np.isfinite(off["reward_return"])
+    with open(off["files"]["reward_curves"], "rb") as f:  # per-episode learned-reward grid
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     pre, _, _ = load_offline_checkpoint(runs["o"])
     ret, t = _manual_return(pre.actor, off["seeds"][0])
     assert t == H and abs(ret - off["env_returns"][0]) < 1e-4 * max(1.0, abs(ret))

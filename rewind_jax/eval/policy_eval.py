@@ -102,7 +102,7 @@ def evaluate_policy(run_dir: str, task: str, episodes: int, *, which: str = "las
     lo = env_config.eval_seeds[0] + seed
     seeds = list(range(lo, lo + episodes))
     horizon = env_config.horizon
-    succ, lens, rets, rrets, first = [], [], [], [], None
+    succ, lens, rets, rrets, first, curves = [], [], [], [], None, []
     prefix = _prefix_fn(model_cfg) if model_cfg is not None else None
     for b in range(0, episodes, num_envs):
         group = seeds[b:b + num_envs]
@@ -114,6 +114,10 @@ def evaluate_policy(run_dir: str, task: str, episodes: int, *, which: str = "las
         if prefix is not None:
             rr, pr = episode_reward_returns(prefix, reward_params, res, text)
             rrets += rr.tolist()
+            for i, s_ in enumerate(group):
+                L, ok = int(res["length"][i]), bool(res["success"][i])
+                curves.append({"rewards": np.asarray(pr[i, :L + 1]), "title": f"seed {s_}",
+                               "success_step": L if ok else None, "outcome": "success" if ok else "failure"})
         else:
             pr = None
         if b == 0:
@@ -122,16 +126,21 @@ def evaluate_policy(run_dir: str, task: str, episodes: int, *, which: str = "las
            "env_return": float(np.mean(rets)), "successes": [bool(s) for s in succ], "lengths": lens,
            "env_returns": rets, "seeds": seeds, "run_kind": kind, "which": which if kind == "online" else "last",
            "frame_encoder": fe.name, "instruction": instruction, "task": task, "files": {}}
+    fig_dir = out_dir or os.path.join(run_dir, "eval", task)
     if rrets:
         out["reward_return"] = float(np.mean(rrets))
         out["reward_returns"] = rrets
+        from rewind_jax.eval.plots import plot_reward_grid
+        os.makedirs(fig_dir, exist_ok=True)
+        out["files"]["reward_curves"] = plot_reward_grid(curves, os.path.join(fig_dir, "reward_curves.png"),
+                                                         title=f"{task}: learned reward per episode")
     if video:
         from rewind_jax.eval.video import write_reward_video
         res, pr = first
         L = int(res["length"][0])
         curve = pr[0, :L + 1] if pr is not None else np.zeros(L + 1, np.float32)
-        os.makedirs(out_dir or os.path.join(run_dir, "eval", task), exist_ok=True)
-        path = os.path.join(out_dir or os.path.join(run_dir, "eval", task), f"episode_seed{seeds[0]}.mp4")
+        os.makedirs(fig_dir, exist_ok=True)
+        path = os.path.join(fig_dir, f"episode_seed{seeds[0]}.mp4")
         out["files"]["video"] = write_reward_video(res["images"][0], curve, path,
                                                    success_step=L if res["success"][0] else None,
                                                    title=f"{task}: {instruction}")
