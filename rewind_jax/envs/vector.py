@@ -160,17 +160,29 @@ class VectorEnv:
         a = np.asarray(actions, np.float32)
         if a.shape != (self.num_envs, ACTION_DIM):
             raise ValueError(f"VectorEnv.step: expected actions of shape ({self.num_envs}, {ACTION_DIM}), got {a.shape}")
-        if not self._running.all():
-            ended = np.flatnonzero(~self._running).tolist()
+        return self.step_at(range(self.num_envs), a)
+
+    def step_at(self, indices, actions) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray,
+                                                 dict[str, np.ndarray]]:
+        """Step only the envs ``indices`` (K,) with ``actions`` (K, 4); returns (K, ...) arrays in that order."""
+        idx = [int(i) for i in indices]
+        a = np.asarray(actions, np.float32)
+        if a.shape != (len(idx), ACTION_DIM):
+            raise ValueError(f"VectorEnv.step_at: expected actions of shape ({len(idx)}, {ACTION_DIM}), got {a.shape}")
+        bad = [i for i in idx if not 0 <= i < self.num_envs]
+        if bad:
+            raise ValueError(f"VectorEnv.step_at: env indices {bad} outside [0, {self.num_envs})")
+        ended = [i for i in idx if not self._running[i]]
+        if ended:
             raise ValueError(f"VectorEnv.step: envs {ended} have no running episode (ended or never reset); "
                              "call reset_at(indices) for them first (there is no implicit auto-reset)")
-        idx = list(range(self.num_envs))
-        out = self._call("step", {w: [(i, a[i]) for i in idx if self._owner[i] == w] for w in self._workers_of(idx)})
+        act = dict(zip(idx, a))
+        out = self._call("step", {w: [(i, act[i]) for i in idx if self._owner[i] == w] for w in self._workers_of(idx)})
         obs = _stack_obs([out[i][0] for i in idx])
         reward = np.asarray([out[i][1] for i in idx], np.float32)
         terminated = np.asarray([out[i][2] for i in idx], bool)
         truncated = np.asarray([out[i][3] for i in idx], bool)
-        self._running &= ~(terminated | truncated)
+        self._running[idx] &= ~(terminated | truncated)
         return obs, reward, terminated, truncated, _stack_info([out[i][4] for i in idx])
 
     def scripted_actions(self) -> np.ndarray:

@@ -642,14 +642,9 @@ def _replay_partial(venv, episodes: EpisodeBuffers, t_ep: np.ndarray, obs: dict,
     obs = {k: np.array(v) for k, v in obs.items()}
     for s in range(int(t_ep.max())):
         live = [i for i in range(venv.num_envs) if t_ep[i] > s]
-        per_worker: dict[int, list] = {}
-        for i in live:
-            per_worker.setdefault(venv._owner[i], []).append((i, actions[i, s]))
-        out = venv._call("step", per_worker)  # subset step (VectorEnv.step steps all envs)
-        for i in live:
-            o = out[i][0]
-            for k in obs:
-                obs[k][i] = o[k]
+        o, *_ = venv.step_at(live, actions[live, s])
+        for k in obs:
+            obs[k][live] = o[k]
     err = float(np.abs(obs["state"] - saved_states).max())
     if err > 1e-4:
         raise RuntimeError(f"resume: replaying the partial episodes' actions gave env states {err:.2e} away "
