@@ -133,7 +133,8 @@ class _Run:
 
 
 def _simulate(env: MetaWorldEnv, policy: Callable[[dict, int], np.ndarray], horizon: int,
-              stop_on_success: bool = True) -> _Run:
+              stop_on_success: bool = True, after_step: Callable[[int, dict], bool] | None = None) -> _Run:
+    """Run ``policy`` state-only; ``after_step(t, info)`` sees each step's info and returns True to stop."""
     obs, _ = env.reset()
     acts, states, succ, d = [], [obs["state"]], [False], []
     for t in range(horizon):
@@ -143,7 +144,8 @@ def _simulate(env: MetaWorldEnv, policy: Callable[[dict, int], np.ndarray], hori
         states.append(obs["state"])
         succ.append(info["success"])
         d.append(info["obj_to_target"])
-        if (info["success"] and stop_on_success) or term or trunc:
+        stop = after_step(t, info) if after_step is not None else False
+        if (info["success"] and stop_on_success) or term or trunc or stop:
             break
     return _Run(np.stack(acts), np.stack(states), np.asarray(succ, bool), np.asarray(d, np.float64))
 
@@ -308,21 +310,10 @@ def _labelled_rollout(env: MetaWorldEnv, label: str, rng: np.random.Generator, a
 
 def _simulate_tracking(env: MetaWorldEnv, policy, horizon: int, last_d: list, state: dict, hold: int) -> _Run:
     """_simulate that feeds obj_to_target back to the policy and stops ``hold`` steps after it stops moving."""
-    obs, _ = env.reset()
-    acts, states, succ, d = [], [obs["state"]], [False], []
-    for t in range(horizon):
-        a = np.clip(np.asarray(policy(obs, t), np.float32), -1, 1)
-        obs, _, term, trunc, info = env.step(a)
-        acts.append(a)
-        states.append(obs["state"])
-        succ.append(info["success"])
-        d.append(info["obj_to_target"])
+    def after_step(t: int, info: dict) -> bool:
         last_d[0] = info["obj_to_target"]
-        if info["success"] or term or trunc:
-            break
-        if state["stop"] is not None and t + 1 - state["stop"] >= hold:
-            break
-    return _Run(np.stack(acts), np.stack(states), np.asarray(succ, bool), np.asarray(d, np.float64))
+        return state["stop"] is not None and t + 1 - state["stop"] >= hold
+    return _simulate(env, policy, horizon, after_step=after_step)
 
 
 def _run_job(job: dict) -> tuple[str, str, list[tuple[str, Episode]]]:
