@@ -8,7 +8,6 @@ and 10 critics (2 sampled). Target on one H100: >= 2000 updates/s. Writes JSON w
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -18,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
-from _common import device_info
+from _common import device_info, write_result
 import jax.numpy as jnp
 
 from rewind_jax.rl import iql
@@ -72,10 +71,7 @@ def main():
         "target_updates_per_s_h100": 2000, "quick": args.quick, "compute_dtype": args.dtype,
         "final_critic_loss": float(m["critic_loss"][-1]),
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
-    print(json.dumps(result, indent=2))
+    write_result(result, args.out)
 
 
 if __name__ == "__main__":

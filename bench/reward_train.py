@@ -8,7 +8,6 @@ model FLOPs utilisation, at the paper's shapes (batch 1024 -> 2048 rows after th
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -18,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
-from _common import device_info
+from _common import device_info, write_result
 import jax.numpy as jnp
 import numpy as np
 
@@ -128,10 +127,7 @@ def main():
         r["achieved_tflops"] = f * r["steps_per_s"] / 1e12
         r["mfu"] = (f * r["steps_per_s"] / pk) if pk else None
     results["peak_flops_assumed"] = pk
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=2)
-    print(json.dumps(results, indent=2))
+    write_result(results, args.out)
 
 
 if __name__ == "__main__":

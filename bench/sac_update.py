@@ -9,7 +9,6 @@ ring buffer) that precedes it in the online loop. Writes JSON with the device.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -19,7 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
-from _common import device_info
+from _common import device_info, write_result
 import jax.numpy as jnp
 
 from rewind_jax.rl import replay, sac
@@ -83,10 +82,7 @@ def main():
         "seconds_per_100k_env_steps_of_updates": 1e5 / ups_sampled, "quick": args.quick, "compute_dtype": args.dtype,
         "final_critic_loss": float(m["critic_loss"]),
     }
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
-    print(json.dumps(result, indent=2))
+    write_result(result, args.out)
 
 
 if __name__ == "__main__":
