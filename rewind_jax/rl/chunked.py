@@ -105,9 +105,7 @@ class ChunkedConfig:
             ("tau", 0.0 < self.tau <= 1.0, "in (0, 1]"),
             ("gamma", 0.0 <= self.gamma <= 1.0, "in [0, 1]"),
         ]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ValueError(f"ChunkedConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
+        nets.check_config(self, checks)
 
     @property
     def obs_dim(self) -> int:

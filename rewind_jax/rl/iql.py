@@ -88,9 +88,7 @@ class IQLConfig:
             ("weight_clip", self.weight_clip > 0, "> 0"),
             ("hidden_dims", len(self.hidden_dims) >= 1 and min(self.hidden_dims) >= 1, "non-empty, positive"),
         ]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ValueError(f"IQLConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
+        nets.check_config(self, checks)
         nets.activation_fn(self.activation)
         nets.compute_dtype(self.compute_dtype)
 

@@ -239,3 +239,11 @@ def new_train_state(apply_fn, params, tx) -> TrainState:
     """TrainState whose step is an int32 array from the start (a Python int would compile twice)."""
     return TrainState(step=jnp.zeros((), jnp.int32), apply_fn=apply_fn, params=params, tx=tx,
                       opt_state=tx.init(params))
+
+
+def check_config(config, checks) -> None:
+    """Raise ValueError "<Config>.<field>: found ..., expected ..." for the first (field, ok, expected)
+    in ``checks`` whose ok is False."""
+    for name, ok, expected in checks:
+        if not ok:
+            raise ValueError(f"{type(config).__name__}.{name}: found {getattr(config, name)!r}, expected {expected}")

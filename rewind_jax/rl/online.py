@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rewind_jax.rl import networks as nets
 from rewind_jax.rl import replay as rb
 from rewind_jax.rl import sac
 
@@ -110,9 +111,7 @@ class OnlineConfig:
             ("frame_encoder", self.frame_encoder in ("state", "dinov2"), "'state' or 'dinov2'"),
             ("reward_checkpoint", self.reward_checkpoint in ("best", "last"), "'best' or 'last'"),
         ]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ValueError(f"OnlineConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
+        nets.check_config(self, checks)
 
 
 # -- encoders and instructions --------------------------------------------------------------------

@@ -80,9 +80,7 @@ class SACConfig:
             ("init_temperature", self.init_temperature > 0, "> 0"),
             ("kl_alpha", self.kl_alpha is None or self.kl_alpha >= 0, "None or >= 0"),
         ]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ValueError(f"SACConfig.{name}: found {getattr(self, name)!r}, expected {expected}")
+        nets.check_config(self, checks)
         nets.activation_fn(self.activation)
         nets.compute_dtype(self.compute_dtype)
 
