@@ -6,12 +6,15 @@ for the next control tick and returns the new observation. The reward is always 
 model labels episodes afterwards); ``terminated`` = the operator signalled success, ``truncated`` =
 the operator signalled reset or the episode reached ``max_episode_steps``.
 
-Observation: ``{"frames": {camera: (H, W, 3) uint8}, "proprio": (12,) float32}``.
+Observation: ``{"frames": {camera: (H, W, 3) uint8}, "proprio": (12,) float32}``, plus ``"state"`` when a
+``state_source`` is given (a simulator's state vector). ``clock``/``sleep`` pace the control loop
+(default time.monotonic / time.sleep; a simulator's clock makes the wait advance its physics).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
@@ -44,13 +47,15 @@ class KochEnv:
     """Gymnasium-style env over follower arms (an ArmGroup), cameras and an operator signal source."""
 
     def __init__(self, followers: ArmGroup, cameras: dict | None = None, operator: OperatorSource | None = None,
-                 config: KochEnvConfig = KochEnvConfig()):
+                 config: KochEnvConfig = KochEnvConfig(), clock=time.monotonic, sleep=time.sleep,
+                 state_source=None):
         self.followers = followers
         self.cameras = dict(cameras or {})
         self.operator = operator if operator is not None else KeyboardOperator()
         self.config = config
         self.action_dim = followers.dim
-        self.rate = Rate(config.fps, "KochEnv", 5.0)
+        self.rate = Rate(config.fps, "KochEnv", 5.0, clock=clock, sleep=sleep)  # a sim clock steps physics
+        self.state_source = state_source
         self.timer = SectionTimer()
         self._t = 0
         self._episode = -1
@@ -63,7 +68,10 @@ class KochEnv:
         with self.timer.section("cameras"):
             for name, cam in self.cameras.items():
                 frames[name], stamps[name] = cam.read_latest()
-        return {"frames": frames, "proprio": proprio.astype(np.float32)}, stamps
+        obs = {"frames": frames, "proprio": proprio.astype(np.float32)}
+        if self.state_source is not None:
+            obs["state"] = np.asarray(self.state_source(), np.float32)
+        return obs, stamps
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """Wait for the operator to start the next episode; raises OperatorQuit if they quit."""

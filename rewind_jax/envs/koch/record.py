@@ -49,23 +49,28 @@ class RecordConfig:
 
 
 def record_episode(teleop: Teleop, operator: OperatorSource, config: RecordConfig,
-                   on_tick=None) -> Episode | None:
+                   on_tick=None, state_source=None) -> Episode | None:
     """Record one episode; returns it, or None if the operator quit (before or during it).
 
     The episode ends on 'success' (kept, success flag on the final observation), 'reset' (kept as a
-    failure), 'quit' (discarded), or after ``config.max_steps`` ticks.
+    failure), 'quit' (discarded), or after ``config.max_steps`` ticks. ``state_source()`` (optional,
+    e.g. a simulator's state vector) is sampled with every observation into the episode's ``state``.
     """
     if teleop.leaders is None:
         raise ValueError("record_episode: teleop has no leader arms to record actions from")
     if not operator.wait_start(f"Episode of task {config.task!r}: '{config.instruction}'"):
         return None
-    proprio, leader, sent, stamps = [], [], [], []
+    proprio, leader, sent, stamps, states = [], [], [], [], []
     frames: dict[str, list[np.ndarray]] = {c: [] for c in teleop.cameras}
     success = False
-    rate = Rate(teleop.config.fps, "record", teleop.config.warn_every_s)
-    t_start = time.monotonic()
+    clock = getattr(teleop, "clock", time.monotonic)
+    rate = Rate(teleop.config.fps, "record", teleop.config.warn_every_s, clock=clock,
+                sleep=getattr(teleop, "sleep", time.sleep))
+    t_start = clock()
     for _ in range(config.max_steps):
         tk = teleop.tick()
+        if state_source is not None:
+            states.append(np.asarray(state_source(), np.float32))
         if on_tick is not None:
             on_tick(tk)
         proprio.append(tk.proprio)
@@ -85,6 +90,8 @@ def record_episode(teleop: Teleop, operator: OperatorSource, config: RecordConfi
             break
         rate.sleep()
     last, last_frames, last_stamps = teleop.observe()  # the observation after the final action
+    if state_source is not None:
+        states.append(np.asarray(state_source(), np.float32))
     proprio.append(last)
     for c in frames:
         frames[c].append(last_frames[c])
@@ -103,10 +110,11 @@ def record_episode(teleop: Teleop, operator: OperatorSource, config: RecordConfi
         task=config.task,
         instruction=config.instruction,
         outcome=config.success_outcome if success else "failure",
+        state=np.stack(states) if state_source is not None else None,
         extra=extra,
         info={"robot": "koch-v1.1", "fps": teleop.config.fps, "units": "range_m100_100 body, 0..100 gripper",
               "layout": "left 6 then right 6" if teleop.followers.dim == 12 else f"{teleop.followers.dim} joints",
-              "overruns": rate.overruns, "duration_s": time.monotonic() - t_start},
+              "overruns": rate.overruns, "duration_s": clock() - t_start},
     )
     return ep
 
@@ -120,14 +128,14 @@ def next_key(store: EpisodeStore, config: RecordConfig) -> str:
 
 
 def record(teleop: Teleop, operator: OperatorSource, config: RecordConfig, on_tick=None,
-           metadata: dict | None = None) -> list[str]:
+           metadata: dict | None = None, state_source=None) -> list[str]:
     """Record up to ``config.num_episodes`` episodes; returns the keys written."""
     keys = []
     meta = {"source": "koch-v1.1 teleop", **(metadata or {})}
     with EpisodeStore(config.store_path, "a", metadata=meta):
         pass  # create the file (and fail on a bad path) before the operator starts
     for _ in range(config.num_episodes):
-        ep = record_episode(teleop, operator, config, on_tick)
+        ep = record_episode(teleop, operator, config, on_tick, state_source)
         if ep is None:
             break
         # open per episode: the file is closed (consistent on disk) while the next episode is recorded

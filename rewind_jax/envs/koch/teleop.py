@@ -101,7 +101,8 @@ class SectionTimer:
 class Tick:
     """One control tick. leader_action / sent_action / proprio: (6 * n_arms,) float32 normalised;
     proprio is the follower reading taken before the send; frames: camera -> (H, W, 3) uint8;
-    frame_times: camera -> capture time (time.monotonic s); t: tick start (time.monotonic s)."""
+    frame_times: camera -> capture time (the teleop clock, s); t: tick start (the teleop clock: time.monotonic,
+    or a simulator's clock)."""
 
     leader_action: np.ndarray | None
     sent_action: np.ndarray | None
@@ -115,14 +116,16 @@ class Teleop:
     """Leader arms drive follower arms; cameras are read each tick. ``leaders`` may be None (observe only)."""
 
     def __init__(self, followers: ArmGroup, leaders: ArmGroup | None = None, cameras: dict | None = None,
-                 config: TeleopConfig = TeleopConfig()):
+                 config: TeleopConfig = TeleopConfig(), clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
         if leaders is not None and leaders.dim != followers.dim:
             raise ValueError(f"Teleop: leaders give {leaders.dim} values, followers take {followers.dim}")
         self.followers, self.leaders = followers, leaders
         self.cameras = dict(cameras or {})
         self.config = config
         self.timer = SectionTimer()
-        self.rate = Rate(config.fps, "teleop", config.warn_every_s)
+        self.clock, self.sleep = clock, sleep  # a simulator's clock makes "sleeping" advance its physics
+        self.rate = Rate(config.fps, "teleop", config.warn_every_s, clock=clock, sleep=sleep)
         self.ticks = 0
 
     def observe(self) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, float]]:
@@ -141,7 +144,7 @@ class Teleop:
 
     def tick(self) -> Tick:
         """One unpaced tick: leader read -> follower read -> clip + send -> cameras."""
-        t0 = time.monotonic()
+        t0 = self.clock()
         c0 = time.perf_counter()
         leader = None
         if self.leaders is not None:
