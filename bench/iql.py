@@ -43,14 +43,35 @@ def main():
     ap.add_argument("--updates-per-call", type=int, default=1000)
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
+    ap.add_argument("--variants", default="base",
+                    help="comma list of base | fused | unrollN | fused+unrollN (fused optimizer, scan unroll N)")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
+    rows = [run_variant(args, v) for v in args.variants.split(",")]
+    best = max(rows, key=lambda r: r["updates_per_s"])
+    write_result({**best, "variants": rows, "xla_flags": os.environ.get("XLA_FLAGS", "")}, args.out)
+
+
+def parse_variant(v: str) -> dict:
+    kw = {}
+    for part in v.split("+"):
+        if part == "fused":
+            kw["fused_optimizer"] = True
+        elif part.startswith("unroll"):
+            kw["scan_unroll"] = int(part[len("unroll"):])
+        elif part != "base":
+            raise SystemExit(f"--variants: unknown part {part!r} in {v!r}")
+    return kw
+
+
+def run_variant(args, variant: str) -> dict:
     obs_dim, act_dim = 384 + 768 + 4, 4
     n_rows = 2_000 if args.quick else args.dataset_size
     per_call = 10 if args.quick else args.updates_per_call
     calls = 2 if args.quick else args.calls
 
-    cfg = iql.IQLConfig(batch_size=args.batch, num_critics=args.num_critics, compute_dtype=args.dtype)
+    cfg = iql.IQLConfig(batch_size=args.batch, num_critics=args.num_critics, compute_dtype=args.dtype,
+                        **parse_variant(variant))
     data = synthetic_dataset(jax.random.PRNGKey(0), n_rows, obs_dim, act_dim)
     state = iql.create(jax.random.PRNGKey(1), obs_dim, act_dim, cfg)
     t = time.perf_counter()
@@ -69,9 +90,10 @@ def main():
         "act_dim": act_dim, "dataset_rows": n_rows, "updates_per_call": per_call, "calls": calls,
         "first_call_s_incl_compile": first, "updates_per_s": ups, "seconds_per_100k_updates": 1e5 / ups,
         "target_updates_per_s_h100": 2000, "quick": args.quick, "compute_dtype": args.dtype,
-        "final_critic_loss": float(m["critic_loss"][-1]),
+        "final_critic_loss": float(m["critic_loss"][-1]), "variant": variant,
     }
-    write_result(result, args.out)
+    print(variant, round(ups, 1), "updates/s", flush=True)
+    return result
 
 
 if __name__ == "__main__":

@@ -58,6 +58,20 @@ def make_runs(root: str, frame_name: str, frame_dim: int, quick: bool, hidden):
     return r_dir, o_dir, model
 
 
+def random_instruction_store(root: str, frame_name: str, frame_dim: int, task: str) -> str:
+    """A TrajectoryStore holding a random (seeded) 384-D embedding of ``task``'s canonical instruction,
+    labelled as MiniLM's, so the online loop runs without the text encoder's weights (timing only: the
+    instruction is embedded once per run)."""
+    from rewind_jax.data.metaworld import load_instructions
+    from rewind_jax.data.store import TrajectoryStore
+    text = load_instructions()["tasks"][task]["canonical"]
+    emb = np.random.default_rng(0).normal(size=(1, 384)).astype(np.float32)
+    path = os.path.join(root, "instructions.emb.h5")
+    TrajectoryStore.build([np.zeros((3, frame_dim), np.float32)], [task], {task: emb}, {task: [text]},
+                          metadata={"frame_encoder": frame_name, "text_encoder": "minilm-l6-meanpool"}).save(path)
+    return path
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="CPU-sized: tiny nets and reward model, few steps")
@@ -68,6 +82,9 @@ def main(argv=None) -> dict:
     p.add_argument("--num-workers", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="env steps measured (after a warm-up run)")
     p.add_argument("--sync-timing", action="store_true", help="block after each phase (exact split, no overlap)")
+    p.add_argument("--random-text", action="store_true",
+                   help="random instruction embedding instead of MiniLM (machines without its weights)")
+    p.add_argument("--fused", action="store_true", help="SACConfig.fused_optimizer")
     p.add_argument("--out", default=None, help="also write the JSON here")
     a = p.parse_args(argv)
 
@@ -90,14 +107,16 @@ def main(argv=None) -> dict:
     else:
         frame_name, frame_dim = "state-pad-768", 768
     r_dir, o_dir, model = make_runs(tmp, frame_name, frame_dim, a.quick, hidden)
-    sac_cfg = SACConfig(hidden_dims=hidden, batch_size=64 if a.quick else 256)
+    instr_store = random_instruction_store(tmp, frame_name, frame_dim, "reach-wall") if a.random_text else None
+    sac_cfg = SACConfig(hidden_dims=hidden, batch_size=64 if a.quick else 256, fused_optimizer=a.fused)
     env_cfg = MetaWorldConfig()
     results = {}
     for phase, total in (("warmup", 132 * n_envs), ("measure", steps)):  # warm-up compiles every piece
         cfg = OnlineConfig(task="reach-wall", env_steps=total, warm_start_steps=0, num_envs=n_envs,
                            num_workers=a.num_workers, eval_episodes=0, log_every=total, ckpt_every=10 * total,
                            replay_capacity=max(total, 1024), frame_encoder=a.frame_encoder,
-                           frame_encoder_path=path, frame_encoder_dtype=a.dtype, sync_timing=a.sync_timing)
+                           frame_encoder_path=path, frame_encoder_dtype=a.dtype, sync_timing=a.sync_timing,
+                           instruction_store=instr_store)
         t0 = time.perf_counter()
         s = train_online(None, r_dir, o_dir, sac_cfg, cfg, os.path.join(tmp, phase), progress=False,
                          env_config=env_cfg)
@@ -111,6 +130,7 @@ def main(argv=None) -> dict:
         "num_workers": a.num_workers, "render": a.frame_encoder == "dinov2", "env_steps": s["env_step"],
         "updates": s["updates"], "utd": sac_cfg.utd, "hidden_dims": list(hidden), "batch_size": sac_cfg.batch_size,
         "reward_model_params": "paper (13.3M)" if not a.quick else "tiny", "sync_timing": a.sync_timing,
+        "instruction": "random embedding" if a.random_text else "MiniLM-L6", "fused_optimizer": a.fused,
         "loop_seconds": loop_s, "env_steps_per_s": s["env_step"] / loop_s, "updates_per_s": s["updates"] / loop_s,
         "wall_seconds_incl_setup": wall,
         "time_split_s": timing, "time_split_frac": {k: v / max(sum(timing.values()), 1e-9) for k, v in timing.items()},

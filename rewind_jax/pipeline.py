@@ -65,10 +65,36 @@ class PipelineConfig:
     """Seed of every stage."""
 
 
-def run_pipeline(cfg: PipelineConfig, out: str, progress: bool = True) -> dict:
-    """Run every stage into ``out``; returns {stage: summary}. Stages with outputs on disk are skipped."""
+def paper_state_config() -> PipelineConfig:
+    """The paper's MetaWorld protocol (REFERENCE.md §3, §5-§7) with the state encoder in place of DINOv2
+    (no image weights can be downloaded here): 20 train + 17 eval tasks, the paper reward model (2k steps,
+    batch 1024), IQL 100k steps with 10 critics, SAC 100k env steps on one unseen task. GPU-sized."""
+    from rewind_jax.envs.metaworld import EVAL_TASKS, TRAIN_TASKS
+    return PipelineConfig(
+        train_tasks=TRAIN_TASKS, eval_tasks=EVAL_TASKS, online_task="reach-wall", workers=min(16, os.cpu_count() or 1),
+        model=RewardModelConfig(frame_dim=64), sampler=ClipSamplerConfig(),
+        reward=RewardTrainConfig(steps=2000, eval_every=250, log_every=100, steps_per_call=50),
+        iql=IQLConfig(), offline=OfflineConfig(steps=100_000, updates_per_call=1000, log_every=5000, ckpt_every=50_000,
+                                               label=LabelConfig(success_bonus=200.0)),
+        sac=SACConfig(), online=OnlineConfig(env_steps=100_000, warm_start_steps=4000, num_envs=8,
+                                             eval_every=10_000, eval_episodes=10, log_every=2000, ckpt_every=20_000))
+
+
+PRESETS = {"cpu": PipelineConfig, "paper-state": paper_state_config}
+
+
+STAGES = ("generate", "encode", "reward", "reward metrics", "offline", "online", "curves")
+
+
+def run_pipeline(cfg: PipelineConfig, out: str, progress: bool = True, stop_after: str | None = None) -> dict:
+    """Run every stage into ``out``; returns {stage: summary}. Stages with outputs on disk are skipped.
+
+    ``stop_after``: end after this stage (one of STAGES), e.g. 'encode' to make the data on one machine
+    and train on another."""
+    if stop_after is not None and stop_after not in STAGES:
+        raise ValueError(f"stop_after: found {stop_after!r}, expected one of {STAGES}")
     from rewind_jax.checkpoint import config_to_json
-    from rewind_jax.data.metaworld import generate
+    from rewind_jax.data.metaworld import generate, load_instructions
     from rewind_jax.data.store import TrajectoryStore
     from rewind_jax.encoders import load_frame_encoder, load_text_encoder
     from rewind_jax.encoders.encode import encode_episodes
@@ -88,69 +114,84 @@ def run_pipeline(cfg: PipelineConfig, out: str, progress: bool = True) -> dict:
         times[name] = time.perf_counter()
         print(f"[pipeline] {name}", file=sys.stderr, flush=True)
 
+    class _Stop(Exception):
+        pass
+
     def done(name):
         times[name] = time.perf_counter() - times[name]
+        if name == stop_after:
+            raise _Stop
 
-    stage("generate")
-    env_cfg = MetaWorldConfig(render=False)
-    summary["generate"] = generate(data, tasks=list(cfg.train_tasks) + list(cfg.eval_tasks),
-                                   demos_per_task=cfg.demos_per_task, rollouts=True, render=False,
-                                   workers=cfg.workers, config=env_cfg, progress=progress)["counts"]
-    done("generate")
+    try:
+        stage("generate")
+        env_cfg = MetaWorldConfig(render=False)
+        summary["generate"] = generate(data, tasks=list(cfg.train_tasks) + list(cfg.eval_tasks),
+                                       demos_per_task=cfg.demos_per_task, rollouts=True, render=False,
+                                       workers=cfg.workers, config=env_cfg, progress=progress)["counts"]
+        done("generate")
 
-    stage("encode")
-    fe = load_frame_encoder("state", width=cfg.state_width)
-    te = load_text_encoder()
-    stores = {}
-    for name in ("train_demos", "eval_demos", "eval_rollouts"):
-        src, dst = os.path.join(data, f"{name}.h5"), os.path.join(data, f"{name}.emb.h5")
-        stores[name] = TrajectoryStore.load(dst) if os.path.exists(dst) else \
-            encode_episodes(src, dst, fe, te, progress=progress)
-    done("encode")
+        stage("encode")
+        fe = load_frame_encoder("state", width=cfg.state_width)
+        te = None  # loaded only when a store still needs encoding
+        stores = {}
+        for name in ("train_demos", "eval_demos", "eval_rollouts"):
+            src, dst = os.path.join(data, f"{name}.h5"), os.path.join(data, f"{name}.emb.h5")
+            if not os.path.exists(dst):
+                te = te or load_text_encoder()
+                # the shipped instruction sets: paraphrases for training, held-out ones for the robustness metric
+                stores[name] = encode_episodes(src, dst, fe, te, load_instructions(), progress=progress)
+            else:
+                stores[name] = TrajectoryStore.load(dst)
+        done("encode")
 
-    stage("reward")
-    r_dir = os.path.join(out, "reward")
-    if not _finished(r_dir, cfg.reward.steps):
-        summary["reward"] = train_reward(cfg.model, cfg.sampler, cfg.reward, stores["train_demos"], r_dir,
-                                         eval_store=stores["eval_demos"], resume=os.path.isdir(r_dir),
-                                         run_config={"model": dataclasses.asdict(cfg.model),
-                                                     "reward": dataclasses.asdict(cfg.reward)},
-                                         progress=progress)
-    done("reward")
+        stage("reward")
+        r_dir = os.path.join(out, "reward")
+        if not _finished(r_dir, cfg.reward.steps):
+            summary["reward"] = train_reward(cfg.model, cfg.sampler, cfg.reward, stores["train_demos"], r_dir,
+                                             eval_store=stores["eval_demos"], resume=os.path.isdir(r_dir),
+                                             run_config={"model": dataclasses.asdict(cfg.model),
+                                                         "reward": dataclasses.asdict(cfg.reward)},
+                                             progress=progress)
+        done("reward")
 
-    stage("reward metrics")
-    params, model_cfg, _ = load_reward_checkpoint(r_dir, "best")
-    reward_fn = lambda f, l, t: prefix_rewards(params, f, l, t, cfg=model_cfg)  # noqa: E731
-    metrics = {"eval": evaluate_reward(reward_fn, stores["eval_demos"], stores["eval_rollouts"]),
-               "train": evaluate_reward(reward_fn, stores["train_demos"])}
-    ev_dir = os.path.join(r_dir, "eval")
-    write_metrics(metrics, ev_dir)
-    for split, m in metrics.items():
-        write_figures(m, ev_dir, prefix=f"{split}_")
-    print(format_table(metrics), file=sys.stderr)
-    done("reward metrics")
+        stage("reward metrics")
+        params, model_cfg, _ = load_reward_checkpoint(r_dir, "best")
+        reward_fn = lambda f, l, t: prefix_rewards(params, f, l, t, cfg=model_cfg)  # noqa: E731
+        metrics = {"eval": evaluate_reward(reward_fn, stores["eval_demos"], stores["eval_rollouts"]),
+                   "train": evaluate_reward(reward_fn, stores["train_demos"])}
+        ev_dir = os.path.join(r_dir, "eval")
+        write_metrics(metrics, ev_dir)
+        for split, m in metrics.items():
+            write_figures(m, ev_dir, prefix=f"{split}_")
+        print(format_table(metrics), file=sys.stderr)
+        done("reward metrics")
 
-    stage("offline")
-    o_dir = os.path.join(out, "offline")
-    if not _finished(o_dir, cfg.offline.steps):
-        summary["offline"] = train_offline(r_dir, stores["train_demos"], cfg.iql, cfg.offline, o_dir,
-                                           resume=os.path.isdir(os.path.join(o_dir, "checkpoints")),
-                                           run_config={"iql": config_to_json(cfg.iql)}, progress=progress)
-    done("offline")
+        stage("offline")
+        o_dir = os.path.join(out, "offline")
+        if not _finished(o_dir, cfg.offline.steps):
+            summary["offline"] = train_offline(r_dir, stores["train_demos"], cfg.iql, cfg.offline, o_dir,
+                                               resume=os.path.isdir(os.path.join(o_dir, "checkpoints")),
+                                               run_config={"iql": config_to_json(cfg.iql)}, progress=progress)
+        done("offline")
 
-    stage("online")
-    n_dir = os.path.join(out, "online")
-    online = dataclasses.replace(cfg.online, task=cfg.online_task, seed=cfg.seed)
-    if not _finished(n_dir, online.env_steps, key="env_step"):
-        summary["online"] = train_online(cfg.online_task, r_dir, o_dir, cfg.sac, online, n_dir,
-                                         resume=os.path.isdir(os.path.join(n_dir, "checkpoints")),
-                                         run_config={"sac": config_to_json(cfg.sac), "online": config_to_json(online)},
-                                         progress=progress, env_config=env_cfg)
-    done("online")
+        stage("online")
+        n_dir = os.path.join(out, "online")
+        # the eval store already holds the unseen task's instruction embeddings: no text encoder needed here
+        instr_store = os.path.join(data, "eval_demos.emb.h5") if cfg.online_task in cfg.eval_tasks else None
+        online = dataclasses.replace(cfg.online, task=cfg.online_task, seed=cfg.seed,
+                                     instruction_store=cfg.online.instruction_store or instr_store)
+        if not _finished(n_dir, online.env_steps, key="env_step"):
+            summary["online"] = train_online(cfg.online_task, r_dir, o_dir, cfg.sac, online, n_dir,
+                                             resume=os.path.isdir(os.path.join(n_dir, "checkpoints")),
+                                             run_config={"sac": config_to_json(cfg.sac), "online": config_to_json(online)},
+                                             progress=progress, env_config=env_cfg)
+        done("online")
 
-    stage("curves")
-    summary["curves"] = learning_curves([n_dir], os.path.join(n_dir, "curves"))
-    done("curves")
+        stage("curves")
+        summary["curves"] = learning_curves([n_dir], os.path.join(n_dir, "curves"))
+        done("curves")
+    except _Stop:
+        pass
     summary["seconds"] = times
     with open(os.path.join(out, "pipeline_summary.json"), "w") as f:
         json.dump(summary, f, indent=2, default=str)
@@ -171,9 +212,12 @@ def main(argv=None):
     import tyro
     ap = argparse.ArgumentParser(add_help=False)
     ap.add_argument("--out", default="runs/pipeline")
+    ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                    help="cpu: minutes on 2 cores (default); paper-state: the paper protocol with the state encoder")
+    ap.add_argument("--stop-after", default=None, choices=STAGES, help="end after this stage")
     known, rest = ap.parse_known_args(argv)
-    cfg = tyro.cli(PipelineConfig, args=rest, description=__doc__)
-    run_pipeline(cfg, known.out)
+    cfg = tyro.cli(PipelineConfig, args=rest, default=PRESETS[known.preset](), description=__doc__)
+    run_pipeline(cfg, known.out, stop_after=known.stop_after)
 
 
 if __name__ == "__main__":

@@ -101,6 +101,23 @@ def test_update_n_equals_single_updates_with_same_keys():
     assert int(s_scan.step) == CHUNK
 
 
+def test_fused_optimizer_and_scan_unroll_give_the_same_updates():
+    data, _ = _dataset()
+    key = jax.random.PRNGKey(3)
+    plain, m0 = iql.update_n(iql.create(jax.random.PRNGKey(0), 4, 1, iql.IQLConfig(**SMALL)), key, data, CHUNK)
+    fast_cfg = iql.IQLConfig(**SMALL, fused_optimizer=True, scan_unroll=2)
+    fast, m1 = iql.update_n(iql.create(jax.random.PRNGKey(0), 4, 1, fast_cfg), key, data, CHUNK)
+    # the fused optimizer state is one raveled vector per network, not a per-leaf tree
+    assert jax.tree_util.tree_structure(fast.critic.opt_state) != jax.tree_util.tree_structure(plain.critic.opt_state)
+    for a, b in zip(jax.tree_util.tree_leaves(plain.critic.params), jax.tree_util.tree_leaves(fast.critic.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(plain.actor.params), jax.tree_util.tree_leaves(fast.actor.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(m0["critic_loss"]), np.asarray(m1["critic_loss"]), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="scan_unroll"):
+        iql.IQLConfig(scan_unroll=0)
+
+
 def test_sharded_update_n_on_4_devices_matches_1_device():
     script = textwrap.dedent(
         """

@@ -196,3 +196,26 @@ def test_config_and_encoder_errors(runs):
     with pytest.raises(ValueError, match="needs reward_ckpt"):
         online.train_online("reach", None, runs["o"], SCFG, CFG, os.path.join(runs["root"], "x"), progress=False,
                             env_config=ENV)
+
+
+def test_instruction_store_gives_the_text_encoders_embedding(tmp_path):
+    from rewind_jax.data.metaworld import load_instructions
+    from rewind_jax.data.store import TrajectoryStore
+    from rewind_jax.encoders import load_text_encoder
+    te = load_text_encoder()
+    canon = load_instructions()["tasks"]["reach-wall"]["canonical"]
+    texts = ["push the puck to the goal", canon]
+    emb = np.asarray(te(texts), np.float32)
+    path = str(tmp_path / "eval.emb.h5")
+    TrajectoryStore.build([np.zeros((4, W), np.float32)] * 2, ["push", "reach-wall"],
+                          {"push": emb[:1], "reach-wall": emb[1:]}, {"push": texts[:1], "reach-wall": texts[1:]},
+                          metadata={"frame_encoder": f"state-pad-{W}", "text_encoder": te.name}).save(path)
+    got_text, got = online.instruction_embedding("reach-wall", store=path, trained_on=te.name)
+    want_text, want = online.instruction_embedding("reach-wall", trained_on=te.name)
+    assert got_text == want_text == canon
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert np.abs(got - emb[0]).max() > 1e-2  # the row of this instruction, not the first row
+    with pytest.raises(ValueError, match="has no 'open the window'"):
+        online.instruction_embedding("reach-wall", "open the window", store=path)
+    with pytest.raises(ValueError, match="made by text encoder"):
+        online.instruction_embedding("reach-wall", store=path, trained_on="minilm-l12-meanpool")

@@ -29,6 +29,13 @@ def test_pipeline_end_to_end(tmp_path):
         online=OnlineConfig(env_steps=400, warm_start_steps=100, num_envs=2, num_workers=0, eval_every=400,
                             eval_episodes=1, log_every=100, ckpt_every=400),
     )
+    only_data = run_pipeline(cfg, str(tmp_path), progress=False, stop_after="encode")
+    assert set(only_data) == {"generate", "seconds"} and not (tmp_path / "reward").exists()
+    from rewind_jax.data.store import TrajectoryStore
+    train = TrajectoryStore.load(str(tmp_path / "data" / "train_demos.emb.h5"))
+    ev = TrajectoryStore.load(str(tmp_path / "data" / "eval_demos.emb.h5"))
+    # the shipped instruction sets: canonical + 4 paraphrases per train task, 3 held-out per eval task
+    assert list(train.instr_count) == [5, 5] and list(ev.heldout_count) == [3]
     s = run_pipeline(cfg, str(tmp_path), progress=False)
     assert s["generate"]["train_demos"]["reach"]["demo"] == 2
     assert s["online"]["env_step"] == 400 and s["online"]["updates"] > 0  # episodes end at 128 steps
@@ -39,6 +46,9 @@ def test_pipeline_end_to_end(tmp_path):
         with open(tmp_path / "reward" / "eval" / png, "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     assert os.path.exists(tmp_path / "online" / "curves" / "learning_curves.png")
+    # the online phase read the unseen task's instruction embedding from the eval store
+    online_cfg = json.load(open(tmp_path / "online" / "config.json"))["online"]
+    assert online_cfg["instruction_store"].endswith("eval_demos.emb.h5")
     # a second call finds every stage done and only re-evaluates
     again = run_pipeline(cfg, str(tmp_path), progress=False)
     assert "reward" not in again and "offline" not in again and "online" not in again

@@ -74,6 +74,11 @@ class IQLConfig:
     """Matmul dtype of all networks ("float32" or "bfloat16"); parameters, optimizer and losses stay float32."""
     action_eps: float = nets.ACTION_EPS
     """Dataset actions are clipped into [-1 + eps, 1 - eps] before their tanh-Gaussian log-prob."""
+    fused_optimizer: bool = False
+    """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels)."""
+    scan_unroll: int = 1
+    """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
+    less loop overhead on GPU)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -86,6 +91,7 @@ class IQLConfig:
             ("num_critics", self.num_critics >= 1, ">= 1"),
             ("critics_sampled", 1 <= self.critics_sampled <= self.num_critics, "in [1, num_critics]"),
             ("weight_clip", self.weight_clip > 0, "> 0"),
+            ("scan_unroll", self.scan_unroll >= 1, ">= 1"),
             ("hidden_dims", len(self.hidden_dims) >= 1 and min(self.hidden_dims) >= 1, "non-empty, positive"),
         ]
         nets.check_config(self, checks)
@@ -133,9 +139,10 @@ def create(key: jax.Array, obs_dim: int, act_dim: int, cfg: IQLConfig = IQLConfi
     critic_params = critic.init(k_critic, obs, act)["params"]
     return IQLState(
         actor=nets.new_train_state(actor.apply, actor.init(k_actor, obs)["params"],
-                                   nets.cached_adam(cfg.lr, cfg.actor_cosine_decay_steps)),
-        critic=nets.new_train_state(critic.apply, critic_params, nets.cached_adam(cfg.lr)),
-        value=nets.new_train_state(value.apply, value.init(k_value, obs)["params"], nets.cached_adam(cfg.lr)),
+                                   nets.cached_adam(cfg.lr, cfg.actor_cosine_decay_steps, cfg.fused_optimizer)),
+        critic=nets.new_train_state(critic.apply, critic_params, nets.cached_adam(cfg.lr, fused=cfg.fused_optimizer)),
+        value=nets.new_train_state(value.apply, value.init(k_value, obs)["params"],
+                                   nets.cached_adam(cfg.lr, fused=cfg.fused_optimizer)),
         # a separate buffer: the state is donated, and one buffer may not be donated twice
         target_critic_params=jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), critic_params),
         step=jnp.zeros((), jnp.int32),
@@ -247,7 +254,7 @@ def _update_n(state: IQLState, key: jax.Array, data: dict, n: int, mesh: Mesh | 
             batch = jax.lax.with_sharding_constraint(batch, parallel.batch_sharding(mesh))
         return _update(state, k_update, batch)
 
-    return jax.lax.scan(body, state, jax.random.split(key, n))
+    return jax.lax.scan(body, state, jax.random.split(key, n), unroll=min(state.config.scan_unroll, n))
 
 
 def update_n(state: IQLState, key: jax.Array, data: dict, n: int, mesh: Mesh | None = None) -> tuple[IQLState, dict]:

@@ -230,9 +230,13 @@ def deterministic_actions(actor, obs: jax.Array) -> jax.Array:
 # jit caches key on a TrainState's static fields (apply_fn, tx) by equality: a fresh optax.adam or a
 # bound method of a fresh module never compares equal, so every new state would recompile the update.
 @functools.lru_cache(maxsize=None)
-def cached_adam(lr: float, cosine_decay_steps: int | None = None) -> optax.GradientTransformation:
-    """optax.adam(lr) (optionally with a cosine decay to 0), one object per setting."""
-    return optax.adam(optax.cosine_decay_schedule(lr, cosine_decay_steps) if cosine_decay_steps else lr)
+def cached_adam(lr: float, cosine_decay_steps: int | None = None, fused: bool = False) -> optax.GradientTransformation:
+    """optax.adam(lr) (optionally with a cosine decay to 0), one object per setting.
+
+    ``fused``: run Adam on all parameters raveled into one vector (``optax.flatten``): the same numbers
+    in a few large kernels instead of a few small ones per parameter leaf (launch-bound small updates)."""
+    tx = optax.adam(optax.cosine_decay_schedule(lr, cosine_decay_steps) if cosine_decay_steps else lr)
+    return optax.flatten(tx) if fused else tx
 
 
 def new_train_state(apply_fn, params, tx) -> TrainState:

@@ -89,6 +89,10 @@ class OnlineConfig:
     """DINOv2 checkpoint directory or Hub id (None = facebook/dinov2-base)."""
     frame_encoder_dtype: str = "float32"
     """DINOv2 compute dtype ('float32' or 'bfloat16')."""
+    instruction_store: str | None = None
+    """A TrajectoryStore (.emb.h5) whose instruction table already holds the instruction's embedding
+    (e.g. the encoded eval store, which has every eval task's instructions). The text encoder is then not
+    loaded, so the phase runs where its weights are not installed. None = encode with MiniLM."""
     reward_checkpoint: str = "best"
     """Which reward checkpoint labels the rollouts: 'best' or 'last'."""
     sync_timing: bool = False
@@ -159,19 +163,39 @@ def _text_encoder(path: str | None):
 
 
 def instruction_embedding(task: str, instruction: str | None = None, text_encoder_path: str | None = None,
-                          trained_on: str | None = None) -> tuple[str, np.ndarray]:
-    """(instruction, (E,) float32 MiniLM embedding); default instruction = the task's canonical one."""
+                          trained_on: str | None = None, store: str | None = None) -> tuple[str, np.ndarray]:
+    """(instruction, (E,) float32 MiniLM embedding); default instruction = the task's canonical one.
+
+    With ``store`` (a TrajectoryStore path) the embedding is read from its instruction table instead of
+    running the text encoder; the store's recorded text encoder must be ``trained_on``.
+    """
     if instruction is None:
         from rewind_jax.data.metaworld import load_instructions
         tasks = load_instructions()["tasks"]
         if task not in tasks:
             raise ValueError(f"task {task!r} has no shipped instruction; pass OnlineConfig.instruction")
         instruction = tasks[task]["canonical"]
+    if store is not None:
+        return instruction, _stored_instruction(store, instruction, trained_on)
     te = _text_encoder(text_encoder_path)
     if trained_on and te.name != trained_on:
         raise ValueError(f"text encoder {te.name!r} does not match the {trained_on!r} instruction embeddings "
                          "the reward model was trained on")
     return instruction, np.asarray(te([instruction])[0], np.float32)
+
+
+def _stored_instruction(path: str, instruction: str, trained_on: str | None) -> np.ndarray:
+    from rewind_jax.data.store import TrajectoryStore
+    st = TrajectoryStore.load(path)
+    name = st.metadata.get("text_encoder")
+    if trained_on and name != trained_on:
+        raise ValueError(f"{path}: instruction embeddings made by text encoder {name!r}; the reward model was "
+                         f"trained on {trained_on!r}")
+    rows = [i for i, t in enumerate(st.instruction_texts) if t == instruction]
+    if not rows:
+        raise ValueError(f"{path}: instruction_texts has no {instruction!r} (it holds {len(st.instruction_texts)} "
+                         "instructions); encode it with the text encoder (instruction_store=None)")
+    return np.asarray(st.instructions[rows[0]], np.float32)
 
 
 # -- on-device pieces -----------------------------------------------------------------------------
@@ -408,7 +432,7 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
     frame_dim = model_cfg.frame_dim if model_cfg else int(layout.get("frame", obs_dim - 384 - PROPRIO_DIM))
     fe = frame_encoder_for(cfg.frame_encoder, trained_on.get("frame_encoder"), frame_dim, cfg.frame_encoder_path,
                            cfg.frame_encoder_dtype, where=f"reward model in {reward_ckpt}")
-    instruction, text = instruction_embedding(task, cfg.instruction, trained_on=text_on)
+    instruction, text = instruction_embedding(task, cfg.instruction, trained_on=text_on, store=cfg.instruction_store)
     if model_cfg is not None and text.shape[0] != model_cfg.text_dim:
         raise ValueError(f"instruction embedding is {text.shape[0]}-D; the reward model expects {model_cfg.text_dim}")
     want = text.shape[0] + fe.dim + PROPRIO_DIM

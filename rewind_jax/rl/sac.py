@@ -67,6 +67,8 @@ class SACConfig:
     bonus (paper §8: alpha 10 or 20); the temperature is then not used or learned."""
     backup_kl: bool = True
     """With ``kl_alpha``: subtract alpha * KL(pi || pi_prior)(s') in the critic target, as in the paper."""
+    fused_optimizer: bool = False
+    """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -168,8 +170,8 @@ def create(
         target = _copy(fresh_critic)
     temp = {"log_temperature": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32))}
     return SACState(
-        actor=nets.new_train_state(actor.apply, fresh_actor, nets.cached_adam(cfg.actor_lr)),
-        critic=nets.new_train_state(critic.apply, fresh_critic, nets.cached_adam(cfg.critic_lr)),
+        actor=nets.new_train_state(actor.apply, fresh_actor, nets.cached_adam(cfg.actor_lr, fused=cfg.fused_optimizer)),
+        critic=nets.new_train_state(critic.apply, fresh_critic, nets.cached_adam(cfg.critic_lr, fused=cfg.fused_optimizer)),
         temperature=nets.new_train_state(_temperature_apply, temp, nets.cached_adam(cfg.temperature_lr)),
         target_critic_params=target,
         prior_actor_params=_copy(fresh_actor) if cfg.kl_alpha is not None else None,
