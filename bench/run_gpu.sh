@@ -19,24 +19,27 @@ fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$RES/nvidia-smi.csv" 2>&1
 WANT="${*:-reward fixture metaworld encoders iql iqlgraph sac online}"
 want() { [[ " $WANT " == *" $1 "* ]]; }
+DEADLINE=${DEADLINE:-100000}  # seconds from the start: every run is cut to end 15 s before it
 run() {
   local name=$1 limit=$2; shift 2; local t0=$SECONDS
+  local left=$((DEADLINE - SECONDS - 15)); [ "$left" -lt "$limit" ] && limit=$left
+  [ "$limit" -lt 20 ] && { echo "=== $name skipped (deadline)"; return; }
   echo "=== $name"; timeout "$limit" "$@" > "$RES/$name.log" 2>&1; echo "rc=$? $((SECONDS - t0))s"
   grep -E "updates/s|steps_per_s\"|img/s|error|Error" "$RES/$name.log" | tail -4 | cut -c1-200
 }
 pack() { tar -czf "$OUT/results.tgz" -C "$RES" . ; }
 trap pack EXIT
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
+want fixture && run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt"
 want reward && run reward_train 110 python3 bench/reward_train.py --out "$RES/reward_train.json"
 want reward_f32 && run reward_train_f32 110 python3 bench/reward_train.py --dtype float32 --out "$RES/reward_train_f32.json"
 want iql && run iql 130 python3 bench/iql.py --calls 3 --variants base,fused,unroll4,fused+unroll4 --out "$RES/iql.json"
-want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --out "$RES/iql_graphs.json"
 want sac && run sac_update 45 python3 bench/sac_update.py --out "$RES/sac_update.json"
 want sac && run sac_update_fused 45 python3 bench/sac_update.py --fused --out "$RES/sac_update_fused.json"
-want fixture && run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt"
-want encoders && run encoders 100 python3 bench/encoders.py --batches 1,32,256 --dtypes float32,bfloat16 --min-time 0.3 --out "$RES/encoders.json"
 want metaworld && run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json"
 want online && run online 240 env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:-} --out "$RES/online.json"
+want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --out "$RES/iql_graphs.json"
+want encoders && run encoders 100 python3 bench/encoders.py --batches 1,32,256 --dtypes float32,bfloat16 --min-time 0.3 --out "$RES/encoders.json"
 want protocol && run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
 want protocol && { mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
   runs/paper-state/*/metrics.jsonl runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null;
