@@ -18,6 +18,9 @@ from rewind_jax.envs.metaworld import MetaWorldConfig
 from rewind_jax.rl.offline import OfflineConfig
 from rewind_jax.rl.online import OnlineConfig
 from rewind_jax.rl.sac import SACConfig
+from rewind_jax.rl.chunked import ChunkedConfig
+from rewind_jax.rl.chunked_iql import ChunkedIQLConfig
+from rewind_jax.koch_pipeline import KochOfflineConfig, KochOnlineConfig, RobotConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,8 +60,9 @@ class Config:
 
     phase: Literal["reward", "offline", "online"] = "reward"
     """Which ReWiND phase to run."""
-    preset: Literal["metaworld", "tiny", "koch"] = "metaworld"
-    """Named defaults: 'metaworld' (the paper), 'tiny' (CPU smoke run in minutes), 'koch' (real robot)."""
+    preset: Literal["metaworld", "tiny", "koch", "koch-sim-tiny"] = "metaworld"
+    """Named defaults: 'metaworld' (the paper), 'tiny' (CPU smoke run in minutes), 'koch' (real robot,
+    REFERENCE §8), 'koch-sim-tiny' (the simulated Koch end to end on a CPU, docs/koch.md)."""
     out: str = "runs/reward"
     """Run folder: config.json, checkpoints/, metrics.jsonl."""
     resume: bool = False
@@ -89,6 +93,16 @@ class Config:
     """Online loop: task, env steps, warm start, reward source, evaluation, checkpoints."""
     env: MetaWorldConfig = MetaWorldConfig()
     """MetaWorld environment (camera, rendering, horizon, seed ranges)."""
+    robot: RobotConfig = RobotConfig()
+    """Koch presets: the rig (simulated or real ports), demos and frame encoder."""
+    chunked: ChunkedConfig = ChunkedConfig()
+    """Koch presets: chunked transformer policy / critics and the KL-regularised SAC settings."""
+    chunked_iql: ChunkedIQLConfig = ChunkedIQLConfig()
+    """Koch presets: IQL + AWR of the chunked policy (offline phase)."""
+    koch_offline: KochOfflineConfig = KochOfflineConfig()
+    """Koch presets: offline loop (20k steps, success bonus 125)."""
+    koch_online: KochOnlineConfig = KochOnlineConfig()
+    """Koch presets: online loop (50k steps, 250-step episodes, warm start 3000, 75 gradient steps per rollout)."""
 
 
 def _tiny() -> Config:
@@ -110,13 +124,37 @@ def _tiny() -> Config:
 
 
 def _koch() -> Config:
-    # Real robot (REFERENCE §8): 10k reward steps.
+    # Real robot (REFERENCE §8): 10k reward steps on 5 demos (both views as separate videos), 20k IQL+AWR
+    # steps at batch 256 on 10 demos, 50k online steps; DINOv2 top + side views, real ports.
     return Config(preset="koch", out="runs/koch-reward", reward=RewardTrainConfig(steps=10_000, eval_every=500),
                   offline=OfflineConfig(steps=20_000, label=LabelConfig(success_bonus=125.0)),
-                  iql=IQLConfig(num_critics=5))
+                  iql=IQLConfig(num_critics=5),
+                  robot=RobotConfig(sim=False, encoder="dinov2", cameras=("top=0", "side=2"), eval_demos=0),
+                  chunked=ChunkedConfig(), chunked_iql=ChunkedIQLConfig(batch_size=256),
+                  koch_offline=KochOfflineConfig(steps=20_000), koch_online=KochOnlineConfig())
 
 
-PRESETS = {"metaworld": Config(), "tiny": _tiny(), "koch": _koch()}
+def _koch_sim_tiny() -> Config:
+    # The simulated Koch end to end on a 2-core CPU in minutes: state encoder, small networks, short runs.
+    w = 64
+    return Config(
+        preset="koch-sim-tiny", out="runs/koch-sim/reward",
+        model=RewardModelConfig(frame_dim=w, text_dim=384, d_model=64, num_heads=4, num_layers=2, ff_dim=128,
+                                head_dim=32),
+        sampler=ClipSamplerConfig(batch_size=64),
+        reward=RewardTrainConfig(steps=100, eval_every=50, log_every=25, steps_per_call=25),
+        robot=RobotConfig(sim=True, encoder="state", state_width=w, num_demos=4, reward_demos=3, eval_demos=1,
+                          data_dir="runs/koch-sim/data"),
+        chunked=ChunkedConfig(token_dims=(384, w, 12), chunk_len=10, d_model=32, num_heads=4, ff_dim=64,
+                              num_critics=3, critics_sampled=2, utd=5, batch_size=32),
+        chunked_iql=ChunkedIQLConfig(batch_size=64),
+        koch_offline=KochOfflineConfig(steps=100, updates_per_call=50, log_every=50, ckpt_every=100),
+        koch_online=KochOnlineConfig(env_steps=300, max_episode_steps=150, warm_start_steps=150,
+                                     gradient_steps_per_rollout=10),
+    )
+
+
+PRESETS = {"metaworld": Config(), "tiny": _tiny(), "koch": _koch(), "koch-sim-tiny": _koch_sim_tiny()}
 
 
 def preset(name: str) -> Config:

@@ -92,6 +92,11 @@ def main(argv: list[str] | None = None):
     cfg = parse(sys.argv[1:] if argv is None else argv)
     from rewind_jax.distributed import maybe_initialize
     maybe_initialize()  # multi-host runs: JAX_COORDINATOR_ADDRESS etc. (docs/multihost.md); else a no-op
+    if cfg.preset.startswith("koch"):  # the real-robot recipe (chunked policy, learner thread): docs/koch.md
+        from rewind_jax.koch_pipeline import run_phase
+        summary = run_phase(cfg)
+        print(summary)
+        return summary
     if cfg.phase == "reward":
         return run_reward(cfg)
     if cfg.phase == "offline":

@@ -367,8 +367,9 @@ def create(key: jax.Array, cfg: ChunkedConfig = ChunkedConfig(), actor_params=No
     else:
         target = _copy(c_params)
     return ChunkedSACState(
-        actor=TrainState.create(apply_fn=actor.apply, params=a_params, tx=actor_tx),
-        critic=TrainState.create(apply_fn=critic.apply, params=c_params, tx=critic_tx),
+        # int32 steps from the start: a Python-int step would compile ``update`` a second time
+        actor=nets.new_train_state(actor.apply, a_params, actor_tx),
+        critic=nets.new_train_state(critic.apply, c_params, critic_tx),
         target_critic_params=target,
         prior_actor_params=_copy(a_params),
         kl_alpha=jnp.asarray(cfg.kl_alpha, jnp.float32),
