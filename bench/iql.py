@@ -43,8 +43,9 @@ def main():
     ap.add_argument("--updates-per-call", type=int, default=1000)
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
-    ap.add_argument("--variants", default="base",
-                    help="comma list of base | fused | unrollN | fused+unrollN (fused optimizer, scan unroll N)")
+    ap.add_argument("--variants", default="default",
+                    help="comma list of base (per-leaf Adam, no unroll) | fused | unrollN | fused+unrollN; default = "
+                         "IQLConfig's defaults")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
     rows = [run_variant(args, v) for v in args.variants.split(",")]
@@ -53,7 +54,9 @@ def main():
 
 
 def parse_variant(v: str) -> dict:
-    kw = {}
+    if v == "default":
+        return {}
+    kw = {"fused_optimizer": False, "scan_unroll": 1}
     for part in v.split("+"):
         if part == "fused":
             kw["fused_optimizer"] = True

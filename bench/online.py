@@ -84,7 +84,8 @@ def main(argv=None) -> dict:
     p.add_argument("--sync-timing", action="store_true", help="block after each phase (exact split, no overlap)")
     p.add_argument("--random-text", action="store_true",
                    help="random instruction embedding instead of MiniLM (machines without its weights)")
-    p.add_argument("--fused", action="store_true", help="SACConfig.fused_optimizer")
+    p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
+                   help="SACConfig.fused_optimizer (--no-fused: per-leaf Adam)")
     p.add_argument("--out", default=None, help="also write the JSON here")
     a = p.parse_args(argv)
 

@@ -55,6 +55,8 @@ def main():
     ap.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"])
     ap.add_argument("--steps-per-call", type=int, default=20)
     ap.add_argument("--dropout-rng", default="rbg", choices=["rbg", "threefry"])
+    ap.add_argument("--no-oxe", action="store_true", help="skip the run with the 80/20 OXE mix")
+    ap.add_argument("--no-cost-analysis", action="store_true", help="skip XLA's cost analysis (one compile less)")
     ap.add_argument("--out", default="bench/out/reward_train.json")
     args = ap.parse_args()
 
@@ -74,7 +76,7 @@ def main():
     results = {"device": device_info(), "batch": batch, "rows_per_step": 2 * batch, "frames": 16,
                "dropout_rng": args.dropout_rng,
                "params": None, "steps_per_call": spc, "runs": []}
-    for with_oxe in (False, True):
+    for with_oxe in (False,) if args.no_oxe else (False, True):
         tr = RewardTrainer(model, sampler, train_cfg, target, oxe if with_oxe else None)
         state = tr.init_state()
         results["params"] = count_params(state.params)
@@ -86,6 +88,11 @@ def main():
             return holder["s"].params
 
         t_call = timed(run_e2e, reps)
+        print(f"end to end (oxe={with_oxe}): {spc / t_call:.1f} steps/s", flush=True)
+        flops = float("nan")
+        if args.no_cost_analysis:
+            results["runs"].append({"mode": "end_to_end", "oxe_mix": with_oxe, "steps_per_s": spc / t_call})
+            continue
         # Cost of one step from XLA's own count (forward + backward + optimizer + sampling).
         lowered = jax.jit(lambda s, t, o: _step(tr.setup, s, t, o)).lower(holder["s"], tr.target, tr.oxe)
         compiled = lowered.compile()
@@ -114,6 +121,7 @@ def main():
         return holder["s"].params
 
     t_step = timed(run_step, reps)
+    print(f"step only: {spc / t_step:.1f} steps/s", flush=True)
     results["runs"].append({"mode": "step_only", "oxe_mix": False, "steps_per_s": spc / t_step})
     pk = peak_flops(results["device"]["device_kind"], results["dtype"])
     # Model FLOPs per step: 6 * params * tokens (forward + backward of the dense layers) plus attention

@@ -35,7 +35,8 @@ def main():
     ap.add_argument("--capacity", type=int, default=100_000, help="replay rows (the paper's 100k env steps)")
     ap.add_argument("--updates", type=int, default=500)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
-    ap.add_argument("--fused", action="store_true", help="fused (raveled) Adam: SACConfig.fused_optimizer")
+    ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
+                    help="fused (raveled) Adam: SACConfig.fused_optimizer (--no-fused: per-leaf Adam)")
     ap.add_argument("--out", default="bench/out/sac_update.json")
     args = ap.parse_args()
     obs_dim, act_dim = 384 + 768 + 4, 4

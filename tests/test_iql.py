@@ -104,7 +104,8 @@ def test_update_n_equals_single_updates_with_same_keys():
 def test_fused_optimizer_and_scan_unroll_give_the_same_updates():
     data, _ = _dataset()
     key = jax.random.PRNGKey(3)
-    plain, m0 = iql.update_n(iql.create(jax.random.PRNGKey(0), 4, 1, iql.IQLConfig(**SMALL)), key, data, CHUNK)
+    plain_cfg = iql.IQLConfig(**SMALL, fused_optimizer=False, scan_unroll=1)
+    plain, m0 = iql.update_n(iql.create(jax.random.PRNGKey(0), 4, 1, plain_cfg), key, data, CHUNK)
     fast_cfg = iql.IQLConfig(**SMALL, fused_optimizer=True, scan_unroll=2)
     fast, m1 = iql.update_n(iql.create(jax.random.PRNGKey(0), 4, 1, fast_cfg), key, data, CHUNK)
     # the fused optimizer state is one raveled vector per network, not a per-leaf tree

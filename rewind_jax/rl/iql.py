@@ -74,9 +74,10 @@ class IQLConfig:
     """Matmul dtype of all networks ("float32" or "bfloat16"); parameters, optimizer and losses stay float32."""
     action_eps: float = nets.ACTION_EPS
     """Dataset actions are clipped into [-1 + eps, 1 - eps] before their tanh-Gaussian log-prob."""
-    fused_optimizer: bool = False
-    """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels)."""
-    scan_unroll: int = 1
+    fused_optimizer: bool = True
+    """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels;
+    with scan_unroll 4: 1,422 vs 1,315 updates/s on an H200, bench/results/h200/iql_variants.json)."""
+    scan_unroll: int = 4
     """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
     less loop overhead on GPU)."""
 

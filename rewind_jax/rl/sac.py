@@ -67,8 +67,9 @@ class SACConfig:
     bonus (paper §8: alpha 10 or 20); the temperature is then not used or learned."""
     backup_kl: bool = True
     """With ``kl_alpha``: subtract alpha * KL(pi || pi_prior)(s') in the critic target, as in the paper."""
-    fused_optimizer: bool = False
-    """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels)."""
+    fused_optimizer: bool = True
+    """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels:
+    403 vs 354 UTD-4 updates/s on an H200, bench/results/h200/sac_update*.json)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
