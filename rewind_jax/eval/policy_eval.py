@@ -104,10 +104,16 @@ def evaluate_policy(run_dir: str, task: str, episodes: int, *, which: str = "las
     horizon = env_config.horizon
     succ, lens, rets, rrets, first, curves = [], [], [], [], None, []
     prefix = _prefix_fn(model_cfg) if model_cfg is not None else None
+    # action chunks run as in training (offline runs: open loop, the online default)
+    chunk_exec = {"action_chunk": int(dims.get("action_chunk", 1))}
+    for k in ("chunk_execution", "chunk_ensemble_m"):
+        if k in online:
+            chunk_exec[k] = online[k]
     for b in range(0, episodes, num_envs):
         group = seeds[b:b + num_envs]
         with VectorEnv([task] * len(group), group, env_config, num_workers=num_workers) as venv:
-            res = deterministic_episodes(venv, fe, actor, text, horizon, keep_images=video and b == 0)
+            res = deterministic_episodes(venv, fe, actor, text, horizon, keep_images=video and b == 0,
+                                         **chunk_exec)
         succ += res["success"].tolist()
         lens += res["length"].tolist()
         rets += res["env_return"].tolist()

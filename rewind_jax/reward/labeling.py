@@ -5,6 +5,10 @@ progress after it, R(o_0..o_{t+1}, z) (the release's choice), plus the success b
 of a successful trajectory, which is also the terminal transition. Every training instruction of the
 task labels its own copy of the trajectory, so the transition count is sum_k T_k * n_instructions(task_k).
 
+With ``LabelConfig.action_chunk`` H > 1 the transitions are chunk-level (rl/chunking.chunk_transitions):
+one per step t, actions a_t..a_{t+H-1} flattened (padded past the end by repeating the last action),
+reward sum_k gamma^k r_{t+k}, next_obs at t+H (or the episode end), and a 'discounts' column gamma^h.
+
 The policy observation is ``[instruction (E) | frame embedding (D) | proprio (P)]``; the release meant
 this layout, but a slicing bug dropped the proprio and half the image embedding.
 """
@@ -22,6 +26,7 @@ import numpy as np
 
 from rewind_jax.data.store import TrajectoryStore
 from rewind_jax.reward.model import RewardModelConfig, prefix_rewards
+from rewind_jax.rl.chunking import chunk_transitions
 
 FORMAT = "rewind-transitions"
 VERSION = 1
@@ -39,6 +44,15 @@ class LabelConfig:
     """Label each trajectory once per training instruction of its task (release); False = canonical only."""
     chunk: int = 256
     """Clips per reward-model call inside the compiled labelling."""
+    action_chunk: int = 1
+    """H: actions per transition. 1 = single actions; H > 1 = chunk-level transitions (the release used
+    10): actions a_t..a_{t+H-1} flattened (H * A; past the episode end the last action is repeated),
+    reward = sum_k gamma^k r_{t+k} over the chunk's real steps, next_obs = o_{t+H} (or the last frame),
+    discount gamma^h for the h real steps. The online phase must use the same --online.action-chunk."""
+
+    def __post_init__(self):
+        if int(self.action_chunk) < 1:
+            raise ValueError(f"LabelConfig.action_chunk: found {self.action_chunk}, expected >= 1")
 
 
 def policy_observation(text: np.ndarray, frames: np.ndarray, proprio: np.ndarray | None) -> np.ndarray:
@@ -50,13 +64,15 @@ def policy_observation(text: np.ndarray, frames: np.ndarray, proprio: np.ndarray
 
 
 def label_store(params, model_cfg: RewardModelConfig, store: TrajectoryStore, cfg: LabelConfig = LabelConfig(),
-                success: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], dict]:
+                success: np.ndarray | None = None, gamma: float = 0.99) -> tuple[dict[str, np.ndarray], dict]:
     """Transitions of every (trajectory, instruction) pair, rewards from one batched compiled call.
 
     Needs ``store.actions`` (and uses ``store.proprio`` when present). ``success`` (K,) bool marks the
     trajectories that end in success (default: outcome "demo" or "success"). Returns (arrays, info):
     arrays obs (N, O), actions (N, A), rewards (N,), next_obs (N, O), dones (N,) float32, plus
     traj (N,) int32, instruction (N,) int32 row into store.instructions, t (N,) int32 step index.
+    With ``cfg.action_chunk`` H > 1: actions (N, H * A) and discounts (N,) as well, made with ``gamma``
+    (the RL discount; recorded in info as 'chunk_gamma'), one chunk per step, so N is unchanged.
     """
     if store.actions is None:
         raise ValueError("store has no 'actions': offline labelling needs demos with actions "
@@ -78,7 +94,8 @@ def label_store(params, model_cfg: RewardModelConfig, store: TrajectoryStore, cf
     txt = store.instructions[np.concatenate([instr, np.zeros(pad, np.int32)])]
     rewards = np.asarray(prefix_rewards(params, jnp.asarray(frames[idx]), jnp.asarray(lengths[idx]),
                                         jnp.asarray(txt), cfg=model_cfg, chunk=cfg.chunk))[:n_pairs]
-    out = {k: [] for k in KEYS + ("traj", "instruction", "t")}
+    H = int(cfg.action_chunk)
+    out = {k: [] for k in KEYS + ("traj", "instruction", "t") + (("discounts",) if H > 1 else ())}
     for p, (k, i) in enumerate(pairs):
         T1 = int(store.lengths[k])  # frames = T + 1
         o = int(store.offsets[k])
@@ -90,11 +107,17 @@ def label_store(params, model_cfg: RewardModelConfig, store: TrajectoryStore, cf
         if success[k]:
             r[-1] += cfg.success_bonus
             done[-1] = 1.0
-        out["obs"].append(obs[:-1])
-        out["next_obs"].append(obs[1:])
-        out["actions"].append(store.actions[o:o + T1 - 1].astype(np.float32))
-        out["rewards"].append(r)
-        out["dones"].append(done)
+        acts = store.actions[o:o + T1 - 1].astype(np.float32)
+        if H > 1:
+            ch = chunk_transitions(obs, acts, r, T1 - 1, bool(success[k]), H, gamma)
+            for key in KEYS + ("discounts",):
+                out[key].append(ch[key])
+        else:
+            out["obs"].append(obs[:-1])
+            out["next_obs"].append(obs[1:])
+            out["actions"].append(acts)
+            out["rewards"].append(r)
+            out["dones"].append(done)
         out["traj"].append(np.full(T1 - 1, k, np.int32))
         out["instruction"].append(np.full(T1 - 1, i, np.int32))
         out["t"].append(np.arange(T1 - 1, dtype=np.int32))
@@ -102,7 +125,9 @@ def label_store(params, model_cfg: RewardModelConfig, store: TrajectoryStore, cf
     info = {"num_pairs": n_pairs, "num_transitions": int(len(arrays["rewards"])),
             "obs_layout": {"instruction": store.text_dim, "frame": store.frame_dim,
                            "proprio": 0 if store.proprio is None else int(store.proprio.shape[1])},
-            "success_bonus": cfg.success_bonus, "store_metadata": store.metadata}
+            "success_bonus": cfg.success_bonus, "store_metadata": store.metadata, "action_chunk": H}
+    if H > 1:
+        info["chunk_gamma"] = float(gamma)
     return arrays, info
 
 

@@ -1,4 +1,5 @@
-"""Temporal ensembling of action chunks at rollout (REFERENCE.md §8), following ACT (Zhao et al. 2023).
+"""Action chunks: chunk-level transitions (``chunk_transitions``) and temporal ensembling at rollout
+(REFERENCE.md §7-§8), the latter following ACT (Zhao et al. 2023).
 
 At every control step the chunked policy predicts the next H actions. The action executed at step t is
 the weighted mean of every still-valid prediction for step t, i.e. entry k of the chunk predicted k
@@ -118,3 +119,40 @@ def ensemble_action(state: EnsembleState, m: float) -> jax.Array:
 def ensemble_reset(state: EnsembleState, mask: jax.Array) -> EnsembleState:
     """Forget the history of the envs where ``mask`` (N,) is True (their episodes restarted)."""
     return state.replace(count=jnp.where(mask, 0, state.count))
+
+
+def chunk_transitions(obs, actions, rewards, length, terminal, chunk_len: int, gamma: float, xp=np) -> dict:
+    """Chunk-level transitions of one episode, one per start step t = 0 .. T-1 (stride 1).
+
+    obs (T+1, O) = o_0..o_T, actions (T, A), rewards (T,) per-step rewards (reward of action t), all
+    possibly padded: only the first ``length`` actions (and ``length + 1`` observations) are real, and
+    rows t >= length of the result are padding to drop. ``terminal``: o_length is terminal (success).
+    With H = chunk_len and h_t = min(H, length - t) the real steps the chunk at t covers, row t is
+
+    - obs o_t; actions a_t .. a_{t+H-1} flattened step-major to (H * A,) (index k * A + a). Steps past
+      the episode end are PADDED BY REPEATING THE LAST REAL ACTION a_{length-1}: they were never executed
+      and do not change the reward, next_obs or discount; the padding only keeps the shape fixed;
+    - rewards sum_{k < h_t} gamma^k r_{t+k} (the discounted per-step rewards the chunk earned);
+    - next_obs o_{t+h_t} (o_{t+H}, or the last observation when the episode ended inside the chunk);
+    - dones 1.0 where ``terminal`` and the episode ended inside the chunk (t + h_t == length);
+    - discounts gamma^{h_t}: the TD target is rewards + discounts * (1 - dones) * V(next_obs).
+
+    ``xp`` is numpy (offline labelling) or jax.numpy (inside the jitted online episode end; ``length``
+    and ``terminal`` may then be traced). Returns float32 arrays of leading axis T.
+    """
+    H = int(chunk_len)
+    T, A = actions.shape
+    t = xp.arange(T)
+    step = t[:, None] + xp.arange(H)[None]  # (T, H) env step of chunk entry k
+    real = step < length
+    a_idx = xp.clip(xp.minimum(step, length - 1), 0, T - 1)
+    chunk = actions[a_idx].reshape(T, H * A)
+    w = np.power(np.float32(gamma), np.arange(H)).astype(np.float32)  # gamma^k
+    r = xp.where(real, w[None] * rewards[xp.minimum(step, T - 1)], 0.0).sum(axis=1)
+    h = xp.clip(length - t, 1, H)
+    next_obs = obs[xp.minimum(t + h, obs.shape[0] - 1)]
+    done = xp.logical_and(terminal, t + h >= length)
+    disc = xp.asarray(np.float32(gamma)) ** h
+    f32 = lambda x: x.astype(xp.float32)
+    return {"obs": f32(obs[:T]), "actions": f32(chunk), "rewards": f32(r), "next_obs": f32(next_obs),
+            "dones": f32(done), "discounts": f32(disc)}

@@ -9,7 +9,9 @@ One update, in the reference order:
 
 ``update_n`` samples minibatches from a device-resident dataset inside one ``lax.scan`` of n updates.
 Datasets are dicts: obs (N, O), actions (N, A) in [-1, 1], rewards (N,), next_obs (N, O), dones (N,)
-float32 (1.0 where s' is terminal).
+float32 (1.0 where s' is terminal), and optionally discounts (N,) float32: the per-transition factor
+on V(s') in the TD target (gamma^h for an action chunk that covered h env steps; see
+rl/chunking.chunk_transitions). Without it the factor is ``gamma``.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from rewind_jax import parallel
 from rewind_jax.rl import networks as nets
 
 DATA_KEYS = ("obs", "actions", "rewards", "next_obs", "dones")
+OPTIONAL_KEYS = ("discounts",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,7 +189,8 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
     (actor_loss, log_prob), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor.params)
     actor = state.actor.apply_gradients(grads=g)
 
-    td_target = batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * next_v
+    discount = batch["discounts"] if "discounts" in batch else cfg.gamma
+    td_target = batch["rewards"] + discount * (1.0 - batch["dones"]) * next_v
 
     def critic_loss_fn(params):
         q = state.critic.apply_fn({"params": params}, obs, actions, True, rngs={"dropout": k_critic})
@@ -228,6 +232,7 @@ def validate_dataset(data: dict) -> int:
         "rewards": (n,),
         "next_obs": (n, data["obs"].shape[1] if data["obs"].ndim == 2 else None),
         "dones": (n,),
+        **{k: (n,) for k in OPTIONAL_KEYS if k in data},
     }
     for k, shape in expected.items():
         got = tuple(data[k].shape)
@@ -239,10 +244,11 @@ def validate_dataset(data: dict) -> int:
 
 
 def sample_batch(key: jax.Array, data: dict, batch_size: int) -> dict:
-    """Uniform minibatch (with replacement) of ``batch_size`` rows from a dataset dict."""
+    """Uniform minibatch (with replacement) of ``batch_size`` rows from a dataset dict (with its
+    'discounts' when it has them)."""
     n = data["obs"].shape[0]
     idx = jax.random.randint(key, (batch_size,), 0, n)
-    return {k: data[k][idx] for k in DATA_KEYS}
+    return {k: data[k][idx] for k in DATA_KEYS + OPTIONAL_KEYS if k in data}
 
 
 @functools.partial(jax.jit, static_argnames=("n", "mesh"), donate_argnums=0)

@@ -42,8 +42,10 @@ class OfflineConfig:
     """Labelling of demos into transitions."""
 
 
-def build_transitions(reward_ckpt: str, demos: TrajectoryStore, cfg: OfflineConfig) -> tuple[dict, dict]:
-    """Label ``demos`` with the reward run in ``reward_ckpt``; checks the store matches its encoders."""
+def build_transitions(reward_ckpt: str, demos: TrajectoryStore, cfg: OfflineConfig,
+                      gamma: float = 0.99) -> tuple[dict, dict]:
+    """Label ``demos`` with the reward run in ``reward_ckpt``; checks the store matches its encoders.
+    ``gamma`` (the IQL discount) discounts the rewards inside action chunks (cfg.label.action_chunk > 1)."""
     from rewind_jax.reward.trainer import load_reward_checkpoint
     params, model_cfg, run_cfg = load_reward_checkpoint(reward_ckpt, cfg.reward_checkpoint)
     if demos.frame_dim != model_cfg.frame_dim or demos.text_dim != model_cfg.text_dim:
@@ -55,13 +57,13 @@ def build_transitions(reward_ckpt: str, demos: TrajectoryStore, cfg: OfflineConf
         if a and b and a != b:
             raise ValueError(f"demo store was encoded with {key}={b!r} but the reward model in {reward_ckpt} "
                              f"was trained on {a!r}")
-    arrays, info = label_store(params, model_cfg, demos, cfg.label)
+    arrays, info = label_store(params, model_cfg, demos, cfg.label, gamma=gamma)
     info.update({"reward_ckpt": os.path.abspath(reward_ckpt), "reward_checkpoint": cfg.reward_checkpoint})
     return arrays, info
 
 
 def _device_data(arrays: dict, mesh) -> dict:
-    data = {k: jnp.asarray(arrays[k], jnp.float32) for k in iql.DATA_KEYS}
+    data = {k: jnp.asarray(arrays[k], jnp.float32) for k in iql.DATA_KEYS + iql.OPTIONAL_KEYS if k in arrays}
     return data if mesh is None else parallel.replicate(mesh, data)
 
 
@@ -85,12 +87,14 @@ def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cf
         else:
             if reward_ckpt is None or demos is None:
                 raise ValueError("offline phase needs --reward-ckpt and demos (--data.train) to label")
-            transitions = build_transitions(reward_ckpt, demos, cfg)
+            transitions = build_transitions(reward_ckpt, demos, cfg, gamma=iql_cfg.gamma)
             save_transitions(t_path, *transitions)
     arrays, info = transitions
+    chunk = check_transition_chunks(arrays, info, cfg.label.action_chunk, iql_cfg.gamma, t_path)
     obs_dim, act_dim = int(arrays["obs"].shape[1]), int(arrays["actions"].shape[1])
     run_config = dict(run_config or {})
-    run_config["offline_dims"] = {"obs_dim": obs_dim, "act_dim": act_dim, "obs_layout": info.get("obs_layout")}
+    run_config["offline_dims"] = {"obs_dim": obs_dim, "act_dim": act_dim, "obs_layout": info.get("obs_layout"),
+                                  "action_chunk": chunk}
     ckpt_dir_last = os.path.join(out_dir, "checkpoints", "last")
     if not resume and os.path.isdir(ckpt_dir_last) and os.listdir(ckpt_dir_last):
         raise CheckpointError(f"{out_dir}: already holds checkpoints; pass --resume or choose another --out")
@@ -125,6 +129,25 @@ def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cf
     ckpt.close()
     return {"step": step, "seconds": time.perf_counter() - t0, "num_transitions": int(len(arrays["rewards"])),
             **{f"last/{k}": v for k, v in last.items()}}
+
+
+def check_transition_chunks(arrays: dict, info: dict, action_chunk: int, gamma: float, where: str) -> int:
+    """Raise unless the labelled transitions were made with ``action_chunk`` (and, for chunks, with the
+    discount ``gamma`` and a 'discounts' column); returns action_chunk. Files from before chunking
+    count as action_chunk 1."""
+    made = int(info.get("action_chunk", 1))
+    if made != int(action_chunk):
+        raise ValueError(f"{where}: transitions were labelled with action_chunk={made}, but the config asks "
+                         f"for action_chunk={action_chunk} (--offline.label.action-chunk); relabel into a new "
+                         "--out or use the same chunk length")
+    if made > 1:
+        if "discounts" not in arrays:
+            raise ValueError(f"{where}: action_chunk={made} transitions have no 'discounts' column")
+        g = info.get("chunk_gamma")
+        if g is None or abs(float(g) - float(gamma)) > 1e-9:
+            raise ValueError(f"{where}: chunk rewards were discounted with gamma={g}, but the RL gamma is "
+                             f"{gamma}; relabel with the same gamma")
+    return made
 
 
 def _to_next(step: int, every: int) -> int:

@@ -10,6 +10,17 @@ Loop (one iteration = one step of N parallel envs = N env steps):
   and insert the episode into the device replay.
 The first ``warm_start_steps`` env steps are collected by the frozen pre-trained actor (no updates).
 
+Action chunks (``action_chunk`` H > 1; REFERENCE §7: the release used H = 10): the actor outputs a
+flattened chunk of H actions (act_dim = H * 4, step-major), the same TanhGaussianPolicy as the offline
+IQL actor, so it warm-starts SAC unchanged. Execution (``chunk_execution``): 'open_loop' (default, the
+release) samples a chunk at an env's step 0, H, 2H, ... of each episode and executes it step by step;
+'ensemble' samples a chunk every step and executes the temporal ensemble of all chunks predicted for
+that step (rl/chunking.py, rate ``chunk_ensemble_m``). Either way the episode buffers hold the EXECUTED
+per-step actions, and at the episode end (after the one batched reward call) the episode becomes
+chunk-level rows, one per step t: (o_t, executed a_t..a_{t+H-1}, sum_k gamma^k r_{t+k}, o_{t+h}, done,
+gamma^h) (rl/chunking.chunk_transitions), with a replay 'discounts' column. UTD stays per env step.
+Deterministic evaluation uses the same execution mode with the mean chunk.
+
 Randomness: the action key of the iteration starting at env step s is ``fold_in(act_root, s)`` and the
 update key ``fold_in(update_root, s)`` (see ``run_keys``), so a resumed run draws the same keys.
 
@@ -37,11 +48,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rewind_jax.rl import chunking
 from rewind_jax.rl import networks as nets
 from rewind_jax.rl import replay as rb
 from rewind_jax.rl import sac
 
 REWARD_SOURCES = ("rewind", "sparse", "env")
+CHUNK_EXECUTIONS = ("open_loop", "ensemble")
+BATCH_MIXES = ("uniform", "offline_failure_success")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +112,21 @@ class OnlineConfig:
     sync_timing: bool = False
     """Block after every phase so the recorded time split is exact (slower: updates no longer overlap
     env stepping)."""
+    action_chunk: int = 1
+    """H: the policy predicts chunks of H actions (act_dim = H * 4); 1 = single actions. Must equal the
+    offline run's --offline.label.action-chunk (the release used 10)."""
+    chunk_execution: Literal["open_loop", "ensemble"] = "open_loop"
+    """How chunks are executed (training and evaluation): 'open_loop' = sample a chunk every H steps and
+    run it to its end (the release); 'ensemble' = a chunk every step, execute the temporal ensemble of
+    the predictions for the step (ACT; weights exp(-m i), oldest first)."""
+    chunk_ensemble_m: float = chunking.DEFAULT_M
+    """Temporal-ensembling rate m for chunk_execution='ensemble' (paper §8: 0.01; 0.1 for grasping)."""
+    batch_mix: Literal["uniform", "offline_failure_success"] = "uniform"
+    """Minibatch composition: 'uniform' = offline_ratio from the offline transitions, the rest uniform
+    from the replay; 'offline_failure_success' = offline / online-failure / online-success rows in
+    batch_mix_fractions (the real-robot 50/25/25 sampling, replay.sample_by_outcome)."""
+    batch_mix_fractions: tuple[float, float, float] = (0.5, 0.25, 0.25)
+    """Offline / online-failure / online-success shares for batch_mix='offline_failure_success'."""
 
     def __post_init__(self):
         checks = [
@@ -114,8 +143,22 @@ class OnlineConfig:
             ("ckpt_every", self.ckpt_every >= 1, ">= 1"),
             ("frame_encoder", self.frame_encoder in ("state", "dinov2"), "'state' or 'dinov2'"),
             ("reward_checkpoint", self.reward_checkpoint in ("best", "last"), "'best' or 'last'"),
+            ("action_chunk", self.action_chunk >= 1, ">= 1"),
+            ("chunk_execution", self.chunk_execution in CHUNK_EXECUTIONS, f"one of {CHUNK_EXECUTIONS}"),
+            ("chunk_ensemble_m", math.isfinite(self.chunk_ensemble_m) and self.chunk_ensemble_m >= 0,
+             "a finite number >= 0"),
+            ("batch_mix", self.batch_mix in BATCH_MIXES, f"one of {BATCH_MIXES}"),
+            ("batch_mix_fractions", len(self.batch_mix_fractions) == 3 and min(self.batch_mix_fractions) >= 0
+             and abs(sum(self.batch_mix_fractions) - 1.0) < 1e-6, "three non-negative numbers summing to 1"),
+            ("offline_ratio", self.batch_mix == "uniform" or self.offline_ratio == 0.0,
+             "0 with batch_mix='offline_failure_success' (its offline share is batch_mix_fractions[0])"),
         ]
+        object.__setattr__(self, "batch_mix_fractions", tuple(float(f) for f in self.batch_mix_fractions))
         nets.check_config(self, checks)
+
+    @property
+    def uses_offline_data(self) -> bool:
+        return self.batch_mix != "uniform" or self.offline_ratio > 0
 
 
 # -- encoders and instructions --------------------------------------------------------------------
@@ -261,36 +304,87 @@ def label_episode(reward_params, model_cfg, frames: jax.Array, length, text: jax
 
 
 def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, success, text, reward_params, *,
-                    model_cfg, source: str, bonus: float):
-    """Label env i's ended episode and insert its ``length`` transitions -> (replay, rewards (H,))."""
+                    model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99):
+    """Label env i's ended episode and insert its ``length`` transitions -> (replay, rewards (H,)).
+
+    ``chunk`` > 1: the per-step rewards become chunk-level rows (chunking.chunk_transitions, discount
+    ``gamma``), one per step, with the executed actions of the chunk starting there.
+    """
     h = ep.actions.shape[1]
     rewards = label_episode(reward_params, model_cfg, ep.frames[i], length, text, ep.env_rewards[i], success,
                             source=source, bonus=bonus)
-    dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
-    tr = {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards, "next_obs": ep.obs[i, 1:],
-          "dones": dones}
+    if chunk > 1:
+        tr = chunking.chunk_transitions(ep.obs[i], ep.actions[i], rewards, length, success, chunk, gamma, xp=jnp)
+    else:
+        dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
+        tr = {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards, "next_obs": ep.obs[i, 1:],
+              "dones": dones}
     return rb.insert(replay, tr, length, success.astype(jnp.float32)), rewards
 
 
+def sample_rows(replay: rb.ReplayBuffer, offline, key, n: int, *, offline_ratio: float = 0.0,
+                batch_mix: str = "uniform", fractions: tuple = (0.5, 0.25, 0.25)) -> dict:
+    """The ``n`` rows of one update's minibatches (see OnlineConfig.batch_mix); static mix settings."""
+    if batch_mix == "offline_failure_success":
+        return rb.sample_by_outcome(replay, offline, key, n, fractions)
+    if offline is not None and offline_ratio > 0:
+        return rb.sample_mixed(replay, offline, key, n, offline_ratio)
+    return rb.sample(replay, key, n)
+
+
 def _train_n(state: sac.SACState, replay: rb.ReplayBuffer, offline, key, *, n: int, batch: int,
-             offline_ratio: float):
+             offline_ratio: float, batch_mix: str = "uniform", fractions: tuple = (0.5, 0.25, 0.25)):
     """``n`` SAC updates (each utd critic steps + one actor step) as one lax.scan -> (state, mean metrics)."""
     utd = state.config.utd
 
     def body(s, k):
         k_s, k_u = jax.random.split(k)
-        if offline is not None and offline_ratio > 0:
-            rows = rb.sample_mixed(replay, offline, k_s, utd * batch, offline_ratio)
-        else:
-            rows = rb.sample(replay, k_s, utd * batch)
+        rows = sample_rows(replay, offline, k_s, utd * batch, offline_ratio=offline_ratio, batch_mix=batch_mix,
+                           fractions=fractions)
         return sac.update(s, k_u, sac.as_utd_batches(rows, utd))
 
     state, m = jax.lax.scan(body, state, jax.random.split(key, n))
     return state, jax.tree_util.tree_map(jnp.mean, m)
 
 
-_train_n_jit = jax.jit(_train_n, static_argnames=("n", "batch", "offline_ratio"), donate_argnums=0)
-_finish_episode_jit = jax.jit(_finish_episode, static_argnames=("model_cfg", "source", "bonus"), donate_argnums=0)
+_train_n_jit = jax.jit(_train_n, static_argnames=("n", "batch", "offline_ratio", "batch_mix", "fractions"),
+                       donate_argnums=0)
+_finish_episode_jit = jax.jit(_finish_episode, static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma"),
+                              donate_argnums=0)
+
+
+# -- action-chunk execution -----------------------------------------------------------------------
+
+class ChunkRollout(flax.struct.PyTreeNode):
+    """Per-env chunk execution state: plan (N, H, A) the open-loop chunk being executed, pos (N,) int32
+    steps of it already executed (a new chunk is taken where pos == 0), ens the temporal ensemble."""
+
+    plan: jax.Array
+    pos: jax.Array
+    ens: chunking.EnsembleState
+
+
+def chunk_rollout_init(n: int, chunk: int, act_dim: int) -> ChunkRollout:
+    return ChunkRollout(plan=jnp.zeros((n, chunk, act_dim), jnp.float32), pos=jnp.zeros((n,), jnp.int32),
+                        ens=chunking.ensemble_init(n, chunk, act_dim))
+
+
+@functools.partial(jax.jit, static_argnames=("mode", "m"))
+def execute_chunks(ro: ChunkRollout, chunks: jax.Array, *, mode: str, m: float) -> tuple[ChunkRollout, jax.Array]:
+    """Flat chunks (N, H * A) predicted at this step -> (state, actions (N, A) to execute now)."""
+    n, h, a = ro.plan.shape
+    c = chunks.reshape(n, h, a)
+    if mode == "open_loop":
+        plan = jnp.where((ro.pos == 0)[:, None, None], c, ro.plan)
+        return ro.replace(plan=plan, pos=(ro.pos + 1) % h), plan[jnp.arange(n), ro.pos]
+    ens = chunking.ensemble_add(ro.ens, c)
+    return ro.replace(ens=ens), chunking.ensemble_action(ens, m)
+
+
+@jax.jit
+def reset_chunks(ro: ChunkRollout, mask: jax.Array) -> ChunkRollout:
+    """Envs where ``mask`` (N,) restarted their episode: the next step takes a fresh chunk / ensemble."""
+    return ro.replace(pos=jnp.where(mask, 0, ro.pos), ens=chunking.ensemble_reset(ro.ens, mask))
 
 
 def run_keys(seed: int) -> dict:
@@ -322,8 +416,13 @@ def encode_padded(fe, x: np.ndarray) -> jax.Array:
     return fe(x)
 
 
-def deterministic_episodes(venv, fe, actor, text: np.ndarray, horizon: int, keep_images: bool = False) -> dict:
+def deterministic_episodes(venv, fe, actor, text: np.ndarray, horizon: int, keep_images: bool = False, *,
+                           action_chunk: int = 1, chunk_execution: str = "open_loop",
+                           chunk_ensemble_m: float = chunking.DEFAULT_M) -> dict:
     """One deterministic episode per env of ``venv`` (all reset together, run until each ended).
+
+    With ``action_chunk`` H > 1 the actor's mean chunks (N, H * A) are executed as in training
+    (``chunk_execution``: 'open_loop' or 'ensemble' with rate ``chunk_ensemble_m``).
 
     Returns {"success" (N,) bool, "length" (N,) actions taken, "env_return" (N,), "frames" (N, H+1, D)
     frame embeddings o_0..o_L zero-padded, "images": per env (L+1, S, S, 3) uint8 when keep_images}.
@@ -341,9 +440,15 @@ def deterministic_episodes(venv, fe, actor, text: np.ndarray, horizon: int, keep
     emb = encode_padded(fe, encoder_input(obs, fe))[:n]
     frames[:, 0] = np.asarray(emb)
     prop = obs["proprio"]
+    ro = None
+    if action_chunk > 1:
+        from rewind_jax.envs.metaworld import ACTION_DIM
+        ro = chunk_rollout_init(n, action_chunk, ACTION_DIM)
     for t in range(horizon):
-        a = np.asarray(sac.deterministic_actions(actor, policy_obs(text_j, emb, jnp.asarray(prop))))
-        obs, r, term, trunc, _ = venv.step(a)
+        a = sac.deterministic_actions(actor, policy_obs(text_j, emb, jnp.asarray(prop)))
+        if ro is not None:
+            ro, a = execute_chunks(ro, a, mode=chunk_execution, m=float(chunk_ensemble_m))
+        obs, r, term, trunc, _ = venv.step(np.asarray(a))
         live = ~done
         emb = encode_padded(fe, encoder_input(obs, fe))[:n]
         frames[live, t + 1] = np.asarray(emb)[live]
@@ -419,8 +524,15 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
     dims = off_cfg["offline_dims"]
     obs_dim, act_dim = int(dims["obs_dim"]), int(dims["act_dim"])
     layout = dims.get("obs_layout") or {}
-    if act_dim != ACTION_DIM:
-        raise ValueError(f"{offline_ckpt}: policy act_dim {act_dim}, MetaWorld needs {ACTION_DIM}")
+    chunk = int(cfg.action_chunk)
+    off_chunk = int(dims.get("action_chunk", 1))
+    if off_chunk != chunk:
+        raise ValueError(f"{offline_ckpt}: the offline policy predicts action chunks of {off_chunk} "
+                         f"(--offline.label.action-chunk {off_chunk}), but OnlineConfig.action_chunk is {chunk}; "
+                         f"pass --online.action-chunk {off_chunk} or pre-train with the same chunk length")
+    if act_dim != ACTION_DIM * chunk:
+        raise ValueError(f"{offline_ckpt}: policy act_dim {act_dim}, MetaWorld with action_chunk {chunk} needs "
+                         f"{ACTION_DIM} * {chunk} = {ACTION_DIM * chunk}")
 
     # reward model + encoders
     reward_params, model_cfg, trained_on, text_on = None, None, {}, None
@@ -444,7 +556,7 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
     run_config["online"] = config_to_json(cfg)
     run_config["sac"] = config_to_json(sac_cfg)
     run_config["online_dims"] = {
-        "obs_dim": obs_dim, "act_dim": act_dim, "obs_layout": {"instruction": int(text.shape[0]),
+        "obs_dim": obs_dim, "act_dim": act_dim, "action_chunk": chunk, "obs_layout": {"instruction": int(text.shape[0]),
                                                                "frame": fe.dim, "proprio": PROPRIO_DIM},
         "frame_encoder": fe.name, "instruction": instruction, "task": task, "horizon": horizon,
         "reward_ckpt": os.path.abspath(reward_ckpt) if reward_ckpt else None,
@@ -462,10 +574,12 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
         "sac": sac.create(keys["init"], obs_dim, act_dim, sac_cfg, actor_params=iql_state.actor.params,
                           critic_params=iql_state.critic.params,
                           target_critic_params=iql_state.target_critic_params),
-        "replay": rb.create(cfg.replay_capacity, obs_dim, act_dim),
-        "episodes": empty_episodes(n, horizon, fe.dim, obs_dim, act_dim),
+        "replay": rb.create(cfg.replay_capacity, obs_dim, act_dim, discounts=chunk > 1),
+        "episodes": empty_episodes(n, horizon, fe.dim, obs_dim, ACTION_DIM),
         "loop": _fresh_counters(n),
     }
+    if chunk > 1:
+        state["chunk"] = chunk_rollout_init(n, chunk, ACTION_DIM)
     del iql_state
     start = 0
     if resume and ckpt.latest_step() is not None:
@@ -473,15 +587,21 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
         start = int(state["loop"]["env_step"])
 
     offline = None
-    if cfg.offline_ratio > 0:
+    if cfg.uses_offline_data:
         from rewind_jax.reward.labeling import load_transitions
-        arrays, _ = load_transitions(os.path.join(offline_ckpt, "transitions.h5"))
-        offline = {k: jnp.asarray(arrays[k], jnp.float32) for k in rb.ROW_KEYS}
+        from rewind_jax.rl.offline import check_transition_chunks
+        t_path = os.path.join(offline_ckpt, "transitions.h5")
+        arrays, t_info = load_transitions(t_path)
+        check_transition_chunks(arrays, t_info, chunk, sac_cfg.gamma, t_path)
+        offline = {k: jnp.asarray(arrays[k], jnp.float32) for k in rb.ROW_KEYS + (("discounts",) if chunk > 1 else ())}
 
     text_j = jnp.asarray(text)
     finish = functools.partial(_finish_episode_jit, model_cfg=model_cfg, source=cfg.reward_source,
-                               bonus=float(cfg.success_bonus))
-    train_n = functools.partial(_train_n_jit, batch=batch, offline_ratio=float(cfg.offline_ratio))
+                               bonus=float(cfg.success_bonus), chunk=chunk, gamma=float(sac_cfg.gamma))
+    train_n = functools.partial(_train_n_jit, batch=batch, offline_ratio=float(cfg.offline_ratio),
+                                batch_mix=cfg.batch_mix, fractions=cfg.batch_mix_fractions)
+    chunk_exec = dict(action_chunk=chunk, chunk_execution=cfg.chunk_execution,
+                      chunk_ensemble_m=float(cfg.chunk_ensemble_m))
 
     needs_frames = fe.input_kind == "frames"
     env_cfg = dataclasses.replace(env_config, render=needs_frames)
@@ -501,7 +621,7 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
 
     def evaluate(env_step: int):
         t0 = time.perf_counter()
-        res = deterministic_episodes(eval_venv, fe, state["sac"].actor, text, horizon)
+        res = deterministic_episodes(eval_venv, fe, state["sac"].actor, text, horizon, **chunk_exec)
         rec = {"eval/success": float(res["success"].mean()), "eval/length": float(res["length"].mean()),
                "eval/env_return": float(res["env_return"].mean())}
         if prefix is not None:
@@ -536,6 +656,9 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
         while step < end:
             t0 = time.perf_counter()
             actions = _act(state["sac"].actor, jax.random.fold_in(keys["act"], step), cur)
+            if chunk > 1:  # sampled chunks (N, H * A) -> the actions executed at this step (N, A)
+                state["chunk"], actions = execute_chunks(state["chunk"], actions, mode=cfg.chunk_execution,
+                                                         m=float(cfg.chunk_ensemble_m))
             a_host = np.asarray(actions)
             t1 = time.perf_counter()
             timing["act"] += t1 - t0
@@ -589,6 +712,8 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
                 started[idx] = True
                 state["episodes"] = _start_episodes(state["episodes"], jnp.asarray(started), emb_all[src_j],
                                                     pobs_all[src_j])
+                if chunk > 1:
+                    state["chunk"] = reset_chunks(state["chunk"], jnp.asarray(started))
                 cur = pobs_all[src_j]
             else:
                 cur = pobs_all[:n]
@@ -676,12 +801,17 @@ def _replay_partial(venv, episodes: EpisodeBuffers, t_ep: np.ndarray, obs: dict,
 
 
 def _full_target(cfg: dict, sac_cfg: sac.SACConfig) -> dict:
+    from rewind_jax.envs.metaworld import ACTION_DIM
     dims, on = cfg["online_dims"], cfg["online"]
     n, h = on["num_envs"], dims["horizon"]
-    return {"sac": sac.create(jax.random.PRNGKey(0), dims["obs_dim"], dims["act_dim"], sac_cfg),
-            "replay": rb.create(on["replay_capacity"], dims["obs_dim"], dims["act_dim"]),
-            "episodes": empty_episodes(n, h, dims["obs_layout"]["frame"], dims["obs_dim"], dims["act_dim"]),
-            "loop": _fresh_counters(n)}
+    chunk = int(dims.get("action_chunk", 1))
+    target = {"sac": sac.create(jax.random.PRNGKey(0), dims["obs_dim"], dims["act_dim"], sac_cfg),
+              "replay": rb.create(on["replay_capacity"], dims["obs_dim"], dims["act_dim"], discounts=chunk > 1),
+              "episodes": empty_episodes(n, h, dims["obs_layout"]["frame"], dims["obs_dim"], ACTION_DIM),
+              "loop": _fresh_counters(n)}
+    if chunk > 1:
+        target["chunk"] = chunk_rollout_init(n, chunk, ACTION_DIM)
+    return target
 
 
 def _online_config(run_dir: str) -> tuple[dict, sac.SACConfig]:

@@ -3,6 +3,9 @@
 Rows use the offline dataset layout (see rl/iql.py): obs (C, O), actions (C, A), rewards (C,),
 next_obs (C, O), dones (C,) float32, plus ``success`` (C,) float32 = 1.0 for transitions of an episode
 that ended in success (for the real-robot offline / online-failure / online-success sampling).
+A buffer made with ``discounts=True`` also holds discounts (C,) float32, the per-row factor on the
+next-state value (gamma^h for action chunks, rl/chunking.chunk_transitions); samples then carry it, and
+offline dicts mixed into them must have it too. Without it the field is None (not a pytree leaf).
 """
 
 from __future__ import annotations
@@ -28,14 +31,16 @@ class ReplayBuffer(flax.struct.PyTreeNode):
     success: jax.Array
     ptr: jax.Array
     size: jax.Array
+    discounts: jax.Array | None = None
 
     @property
     def capacity(self) -> int:
         return self.rewards.shape[0]
 
 
-def create(capacity: int, obs_dim: int, act_dim: int) -> ReplayBuffer:
-    """Empty buffer of ``capacity`` rows for observations (obs_dim,) and actions (act_dim,)."""
+def create(capacity: int, obs_dim: int, act_dim: int, discounts: bool = False) -> ReplayBuffer:
+    """Empty buffer of ``capacity`` rows for observations (obs_dim,) and actions (act_dim,); with
+    ``discounts`` a per-row discount column too (inserts must then give 'discounts')."""
     for name, v in (("capacity", capacity), ("obs_dim", obs_dim), ("act_dim", act_dim)):
         if int(v) < 1:
             raise ValueError(f"replay {name}: found {v}, expected >= 1")
@@ -44,15 +49,23 @@ def create(capacity: int, obs_dim: int, act_dim: int) -> ReplayBuffer:
         obs=z(capacity, obs_dim), actions=z(capacity, act_dim), rewards=z(capacity),
         next_obs=z(capacity, obs_dim), dones=z(capacity), success=z(capacity),
         ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32),
+        discounts=z(capacity) if discounts else None,
     )
+
+
+def _keys(source) -> tuple[str, ...]:
+    has = source.discounts is not None if isinstance(source, ReplayBuffer) else "discounts" in source
+    return ROW_KEYS + ("discounts",) if has else ROW_KEYS
 
 
 def _check_transitions(buf: ReplayBuffer, tr: dict) -> int:
     missing = [k for k in ROW_KEYS if k not in tr]
     if missing:
         raise ValueError(f"transitions: missing keys {missing}, expected {list(ROW_KEYS)} (+ optional 'success')")
+    if buf.discounts is not None and "discounts" not in tr:
+        raise ValueError("transitions: missing key 'discounts' (this buffer was created with discounts=True)")
     length = tr["rewards"].shape[0]
-    for k in BUFFER_KEYS:
+    for k in _keys(buf) + ("success",):
         if k not in tr:
             continue
         want = (length,) + getattr(buf, k).shape[1:]
@@ -71,7 +84,7 @@ def _insert(buf: ReplayBuffer, tr: dict, count: jax.Array, success: jax.Array) -
     # padded rows get an out-of-range index and are dropped by the scatter
     rows = jnp.where(i < count, (buf.ptr + i) % cap, cap)
     succ = tr["success"] if "success" in tr else jnp.broadcast_to(success, (length,))
-    new = {k: getattr(buf, k).at[rows].set(tr[k].astype(jnp.float32), mode="drop") for k in ROW_KEYS}
+    new = {k: getattr(buf, k).at[rows].set(tr[k].astype(jnp.float32), mode="drop") for k in _keys(buf)}
     new["success"] = buf.success.at[rows].set(succ.astype(jnp.float32), mode="drop")
     return buf.replace(**new, ptr=(buf.ptr + count) % cap, size=jnp.minimum(buf.size + count, cap))
 
@@ -92,7 +105,13 @@ def insert(buf: ReplayBuffer, transitions: dict, count, success=0.0) -> ReplayBu
 
 def _rows(source, idx: jax.Array) -> dict:
     get = (lambda k: getattr(source, k)) if isinstance(source, ReplayBuffer) else (lambda k: source[k])
-    return {k: get(k)[idx] for k in ROW_KEYS}
+    return {k: get(k)[idx] for k in _keys(source)}
+
+
+def _check_offline(buf: ReplayBuffer, offline: dict) -> None:
+    if _keys(offline) != _keys(buf):
+        raise ValueError(f"offline rows have keys {list(_keys(offline))} but the buffer {list(_keys(buf))}: "
+                         "a buffer with discounts (action chunks) mixes only with offline rows that have them")
 
 
 def sample(buf: ReplayBuffer, key: jax.Array, n: int) -> dict:
@@ -120,8 +139,9 @@ def sample_mixed(buf: ReplayBuffer, offline: dict, key: jax.Array, n: int, offli
     on = sample(buf, k_on, n - n_off)
     if n_off == 0:
         return on
+    _check_offline(buf, offline)
     off = _rows(offline, jax.random.randint(k_off, (n_off,), 0, offline["rewards"].shape[0]))
-    return {k: jnp.concatenate([off[k], on[k]]) for k in ROW_KEYS}
+    return {k: jnp.concatenate([off[k], on[k]]) for k in on}
 
 
 def _sample_where(key: jax.Array, mask: jax.Array, n: int) -> jax.Array:
@@ -146,6 +166,7 @@ def sample_by_outcome(
     n_off = int(round(n * fractions[0]))
     n_succ = int(round(n * fractions[2]))
     n_fail = n - n_off - n_succ
+    _check_offline(buf, offline)
     k_off, k_fail, k_succ, k_fb_fail, k_fb_succ = jax.random.split(key, 5)
     valid = jnp.arange(buf.capacity) < buf.size
     is_succ = valid & (buf.success > 0.5)
@@ -163,4 +184,4 @@ def sample_by_outcome(
         online = _rows(buf, _sample_where(k, mask, m))
         fallback = _rows(offline, jax.random.randint(k_fb, (m,), 0, n_off_rows))
         out.append(jax.tree_util.tree_map(lambda a, b: jnp.where(buf.size > 0, a, b), online, fallback))
-    return {k: jnp.concatenate([o[k] for o in out]) for k in ROW_KEYS}
+    return {k: jnp.concatenate([o[k] for o in out]) for k in _keys(buf)}

@@ -194,7 +194,8 @@ def _critic_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState
             next_q = next_q - cfg.kl_alpha * nets.gaussian_kl(mean, log_std, p_mean, p_log_std)
     elif cfg.backup_entropy:
         next_q = next_q - state.temperature.apply_fn({"params": state.temperature.params}) * next_logp
-    target = jax.lax.stop_gradient(batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * next_q)
+    discount = batch["discounts"] if "discounts" in batch else cfg.gamma  # gamma^h for h-step action chunks
+    target = jax.lax.stop_gradient(batch["rewards"] + discount * (1.0 - batch["dones"]) * next_q)
 
     def loss_fn(params):
         q = state.critic.apply_fn({"params": params}, batch["obs"], batch["actions"])
@@ -260,8 +261,9 @@ _update_jit = jax.jit(_update, donate_argnums=0)
 def update(state: SACState, key: jax.Array, batches: dict) -> tuple[SACState, dict]:
     """One high-UTD update: ``utd`` critic steps (lax.scan), then one actor and temperature step.
 
-    batches: dict of ROW_KEYS with leading axes (utd, B) (e.g. a replay sample of utd * B rows reshaped).
-    Jitted; ``state`` is donated. Metrics are scalars (critic ones averaged over the utd steps).
+    batches: dict of ROW_KEYS with leading axes (utd, B) (e.g. a replay sample of utd * B rows reshaped),
+    optionally 'discounts' (utd, B): the factor on the next-state value per row (gamma^h for an action
+    chunk that covered h env steps); without it the factor is ``gamma``. Jitted; ``state`` is donated. Metrics are scalars (critic ones averaged over the utd steps).
     """
     cfg = state.config
     missing = [k for k in ROW_KEYS if k not in batches]
@@ -271,7 +273,10 @@ def update(state: SACState, key: jax.Array, batches: dict) -> tuple[SACState, di
         raise ValueError(
             f"batches['rewards']: found shape {tuple(batches['rewards'].shape)}, expected (utd={cfg.utd}, B)"
         )
-    return _update_jit(state, key, {k: batches[k] for k in ROW_KEYS})
+    if "discounts" in batches and tuple(batches["discounts"].shape) != tuple(batches["rewards"].shape):
+        raise ValueError(f"batches['discounts']: found shape {tuple(batches['discounts'].shape)}, expected "
+                         f"{tuple(batches['rewards'].shape)} (as 'rewards')")
+    return _update_jit(state, key, {k: batches[k] for k in ROW_KEYS + ("discounts",) if k in batches})
 
 
 def as_utd_batches(rows: dict, utd: int) -> dict:
