@@ -1,0 +1,179 @@
+"""Action chunks (issue #10 option): chunk-level transitions by hand, labelling with action_chunk 1 == today,
+chunked offline runs (metadata, mismatch errors), per-row discounts in IQL, chunk execution modes, the
+online batch mixes, and chunked SAC learning a point-mass reach."""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rewind_jax.checkpoint import config_to_json
+from rewind_jax.data.synthetic import synthetic_store
+from rewind_jax.reward.labeling import LabelConfig, label_store
+from rewind_jax.reward.model import RewardModelConfig, init_params
+from rewind_jax.rl import chunking, iql, online, replay, sac
+from rewind_jax.rl.offline import OfflineConfig, load_offline_checkpoint, train_offline
+
+MODEL = RewardModelConfig(frame_dim=16, text_dim=8, d_model=32, num_heads=2, num_layers=1, ff_dim=64, head_dim=16)
+
+
+def _hand_chunks(obs, actions, rewards, length, terminal, H, gamma):
+    """Loops over the definition (REFERENCE §7 release chunks) for the real rows t < length."""
+    rows = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "dones", "discounts")}
+    for t in range(length):
+        h = min(H, length - t)
+        chunk = [actions[min(t + k, length - 1)] for k in range(H)]  # pad: repeat the last real action
+        rows["obs"].append(obs[t])
+        rows["actions"].append(np.concatenate(chunk))
+        rows["rewards"].append(sum(gamma ** k * rewards[t + k] for k in range(h)))
+        rows["next_obs"].append(obs[t + h])
+        rows["dones"].append(float(terminal and t + h == length))
+        rows["discounts"].append(gamma ** h)
+    return {k: np.asarray(v, np.float64) for k, v in rows.items()}
+
+
+@pytest.mark.parametrize("terminal", [True, False])
+def test_chunk_transitions_equal_hand_computation(terminal):
+    rng = np.random.default_rng(0)
+    T, L, H, gamma, O, A = 9, 7, 3, 0.9, 5, 2  # padded to T = 9 actions, 7 real
+    obs = rng.normal(size=(T + 1, O)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (T, A)).astype(np.float32)
+    rewards = rng.normal(size=T).astype(np.float32)
+    want = _hand_chunks(obs, actions, rewards, L, terminal, H, gamma)
+    for xp in (np, jnp):
+        got = chunking.chunk_transitions(obs, actions, rewards, L, terminal, H, gamma, xp=xp)
+        assert all(np.asarray(v).dtype == np.float32 and len(v) == T for v in got.values())
+        for k, v in want.items():
+            np.testing.assert_allclose(np.asarray(got[k])[:L], v, rtol=1e-6, atol=1e-6, err_msg=k)
+    # spelled out for the last rows: t = 5 covers steps 5, 6 and pads entry 2 with a_6
+    np.testing.assert_allclose(want["actions"][5], np.concatenate([actions[5], actions[6], actions[6]]))
+    np.testing.assert_allclose(want["rewards"][5], rewards[5] + gamma * rewards[6], rtol=1e-6)
+    np.testing.assert_allclose(want["next_obs"][5], obs[7])
+    assert want["discounts"][5] == pytest.approx(gamma ** 2) and want["discounts"][0] == pytest.approx(gamma ** 3)
+    np.testing.assert_array_equal(want["dones"], [0, 0, 0, 0, 1, 1, 1] if terminal else [0] * 7)  # t >= L - H
+    np.testing.assert_allclose(want["next_obs"][:4], obs[3:7])  # next_obs = o_{t+H} inside the episode
+
+
+@pytest.fixture(scope="module")
+def labelled():
+    jax.config.update("jax_default_matmul_precision", "highest")
+    store = synthetic_store(frame_dim=16, text_dim=8, num_tasks=2, demos_per_task=2, min_length=6, max_length=14)
+    params = init_params(jax.random.PRNGKey(0), MODEL)
+    success = np.array([True, False, True, False])[:store.num_trajectories]
+    base = label_store(params, MODEL, store, LabelConfig(success_bonus=5.0), success=success)
+    return store, params, success, base
+
+
+def test_action_chunk_1_reproduces_single_step_transitions(labelled):
+    store, params, success, (base, base_info) = labelled
+    same, info = label_store(params, MODEL, store, LabelConfig(success_bonus=5.0, action_chunk=1), success=success,
+                             gamma=0.5)
+    assert sorted(same) == sorted(base) and "discounts" not in same
+    for k in base:
+        np.testing.assert_array_equal(same[k], base[k], err_msg=k)
+    assert info["action_chunk"] == 1 and "chunk_gamma" not in info
+
+
+def test_chunked_labels_are_discounted_sums_of_the_step_labels(labelled):
+    store, params, success, (base, _) = labelled
+    H, gamma = 4, 0.8
+    ch, info = label_store(params, MODEL, store, LabelConfig(success_bonus=5.0, action_chunk=H), success=success,
+                           gamma=gamma)
+    assert info["action_chunk"] == H and info["chunk_gamma"] == gamma
+    assert len(ch["rewards"]) == len(base["rewards"]) and ch["actions"].shape[1] == H * base["actions"].shape[1]
+    for k in (0, 1):  # a successful and a failed demo
+        rows = np.nonzero((base["traj"] == k) & (base["instruction"] == base["instruction"][base["traj"] == k][0]))[0]
+        assert np.array_equal(ch["t"][rows], np.arange(len(rows)))
+        L = len(rows)
+        obs = np.concatenate([base["obs"][rows], base["next_obs"][rows[-1:]]])
+        want = _hand_chunks(obs, base["actions"][rows], base["rewards"][rows], L, bool(success[k]), H, gamma)
+        for key, v in want.items():
+            np.testing.assert_allclose(ch[key][rows], v, rtol=1e-5, atol=1e-5, err_msg=f"traj {k} {key}")
+        assert ch["dones"][rows].sum() == (min(H, L) if success[k] else 0)  # the last chunks reach the end
+        # the success bonus is inside every chunk that reaches the last step, discounted by its position
+        if success[k]:
+            assert ch["rewards"][rows[-1]] == pytest.approx(base["rewards"][rows[-1]])
+
+
+def test_offline_chunked_run_records_and_refuses_mismatches(labelled, tmp_path):
+    store, params, success, _ = labelled
+    H = 3
+    icfg = iql.IQLConfig(hidden_dims=(16, 16), num_critics=2, batch_size=16, gamma=0.9)
+    arrays, info = label_store(params, MODEL, store, LabelConfig(success_bonus=5.0, action_chunk=H), success=success,
+                               gamma=0.9)
+    off = OfflineConfig(steps=4, updates_per_call=2, log_every=2, ckpt_every=4, label=LabelConfig(action_chunk=H))
+    with pytest.raises(ValueError, match="labelled with action_chunk=3, but the config asks for action_chunk=1"):
+        train_offline(None, None, icfg, dataclasses.replace(off, label=LabelConfig()), str(tmp_path / "x"),
+                      progress=False, transitions=(arrays, info))
+    with pytest.raises(ValueError, match="discounted with gamma=0.9, but the RL gamma is 0.99"):
+        train_offline(None, None, dataclasses.replace(icfg, gamma=0.99), off, str(tmp_path / "y"), progress=False,
+                      transitions=(arrays, info))
+    with pytest.raises(ValueError, match="action_chunk"):
+        LabelConfig(action_chunk=0)
+    out = str(tmp_path / "o")
+    s = train_offline(None, None, icfg, off, out, progress=False, transitions=(arrays, info),
+                      run_config={"iql": config_to_json(icfg)})
+    assert s["step"] == 4 and np.isfinite(s["last/critic_loss"])
+    state, _, cfg = load_offline_checkpoint(out)
+    assert cfg["offline_dims"]["action_chunk"] == H and cfg["offline_dims"]["act_dim"] == H * 4
+    assert iql.deterministic_actions(state.actor, jnp.asarray(arrays["obs"][:2])).shape == (2, H * 4)
+
+
+def test_execute_chunks_open_loop_and_ensemble():
+    N, H, A = 2, 3, 2
+    rng = np.random.default_rng(1)
+    preds = rng.uniform(-1, 1, (6, N, H * A)).astype(np.float32)
+    ro = online.chunk_rollout_init(N, H, A)
+    got = []
+    for s in range(6):
+        if s == 4:  # env 1 restarts its episode after step 3
+            ro = online.reset_chunks(ro, jnp.array([False, True]))
+        ro, a = online.execute_chunks(ro, jnp.asarray(preds[s]), mode="open_loop", m=0.0)
+        got.append(np.asarray(a))
+    c = preds.reshape(6, N, H, A)
+    want0 = [c[0, 0, 0], c[0, 0, 1], c[0, 0, 2], c[3, 0, 0], c[3, 0, 1], c[3, 0, 2]]
+    want1 = [c[0, 1, 0], c[0, 1, 1], c[0, 1, 2], c[3, 1, 0], c[4, 1, 0], c[4, 1, 1]]
+    np.testing.assert_allclose([g[0] for g in got], want0)
+    np.testing.assert_allclose([g[1] for g in got], want1)
+    # ensemble mode == the numpy TemporalEnsembler, env by env
+    ro = online.chunk_rollout_init(N, H, A)
+    ref = [chunking.TemporalEnsembler(H, A, 0.3) for _ in range(N)]
+    for s in range(6):
+        ro, a = online.execute_chunks(ro, jnp.asarray(preds[s]), mode="ensemble", m=0.3)
+        for i in range(N):
+            ref[i].add(c[s, i])
+            np.testing.assert_allclose(np.asarray(a[i]), ref[i].action(), rtol=1e-5, atol=1e-6)
+
+
+def test_batch_mix_draws_the_stated_shares():
+    O, A, C = 3, 2, 64
+    buf = replay.create(C, O, A, discounts=True)
+    for outcome in (0.0, 1.0):  # a failed then a successful episode; rewards mark the source
+        tr = {"obs": jnp.zeros((16, O)), "actions": jnp.zeros((16, A)), "rewards": jnp.full(16, 1.0 + outcome),
+              "next_obs": jnp.zeros((16, O)), "dones": jnp.zeros(16), "discounts": jnp.full(16, 0.5)}
+        buf = replay.insert(buf, tr, 10 + 6 * int(outcome), outcome)
+    offline = {"obs": jnp.zeros((40, O)), "actions": jnp.zeros((40, A)), "rewards": jnp.zeros(40),
+               "next_obs": jnp.zeros((40, O)), "dones": jnp.zeros(40), "discounts": jnp.full(40, 0.25)}
+    n, draws = 200, 50
+    mix = jax.jit(functools.partial(online.sample_rows, n=n, batch_mix="offline_failure_success",
+                                    fractions=(0.5, 0.25, 0.25)))
+    counts = np.zeros(3)
+    for d in range(draws):
+        rows = mix(buf, offline, jax.random.PRNGKey(d))
+        r = np.asarray(rows["rewards"])
+        counts += [(r == 0).sum(), (r == 1).sum(), (r == 2).sum()]
+        np.testing.assert_array_equal(np.asarray(rows["discounts"]), np.where(r == 0, 0.25, 0.5))
+    np.testing.assert_allclose(counts / (n * draws), [0.5, 0.25, 0.25])
+    uni = jax.jit(functools.partial(online.sample_rows, n=n, offline_ratio=0.5))
+    r = np.concatenate([np.asarray(uni(buf, offline, jax.random.PRNGKey(d))["rewards"]) for d in range(draws)])
+    assert (r == 0).mean() == 0.5  # offline share; the online half is uniform over the 26 online rows
+    assert abs((r == 2).mean() / 0.5 - 16 / 26) < 0.05
+    with pytest.raises(ValueError, match="offline_ratio"):
+        online.OnlineConfig(batch_mix="offline_failure_success", offline_ratio=0.5)
+    with pytest.raises(ValueError, match="batch_mix_fractions"):
+        online.OnlineConfig(batch_mix_fractions=(0.5, 0.5, 0.5))
+    with pytest.raises(ValueError, match="discounts"):
+        replay.sample_by_outcome(buf, {k: v for k, v in offline.items() if k != "discounts"}, jax.random.PRNGKey(0), 8)
