@@ -3,9 +3,10 @@
 Rows use the offline dataset layout (see rl/iql.py): obs (C, O), actions (C, A), rewards (C,),
 next_obs (C, O), dones (C,) float32, plus ``success`` (C,) float32 = 1.0 for transitions of an episode
 that ended in success (for the real-robot offline / online-failure / online-success sampling).
-A buffer made with ``discounts=True`` also holds discounts (C,) float32, the per-row factor on the
-next-state value (gamma^h for action chunks, rl/chunking.chunk_transitions); samples then carry it, and
-offline dicts mixed into them must have it too. Without it the field is None (not a pytree leaf).
+A buffer made with ``discounts=True`` (a ``DiscountedReplayBuffer``) also holds discounts (C,) float32,
+the per-row factor on the next-state value (gamma^h for action chunks, rl/chunking.chunk_transitions);
+samples then carry it, and offline dicts mixed into them must have it too. The plain ``ReplayBuffer``
+keeps its fields (and checkpoint layout) unchanged.
 """
 
 from __future__ import annotations
@@ -31,11 +32,16 @@ class ReplayBuffer(flax.struct.PyTreeNode):
     success: jax.Array
     ptr: jax.Array
     size: jax.Array
-    discounts: jax.Array | None = None
 
     @property
     def capacity(self) -> int:
         return self.rewards.shape[0]
+
+
+class DiscountedReplayBuffer(ReplayBuffer):
+    """A ReplayBuffer with a per-row discounts (C,) column (action chunks)."""
+
+    discounts: jax.Array
 
 
 def create(capacity: int, obs_dim: int, act_dim: int, discounts: bool = False) -> ReplayBuffer:
@@ -45,16 +51,16 @@ def create(capacity: int, obs_dim: int, act_dim: int, discounts: bool = False) -
         if int(v) < 1:
             raise ValueError(f"replay {name}: found {v}, expected >= 1")
     z = lambda *s: jnp.zeros(s, jnp.float32)
-    return ReplayBuffer(
+    fields = dict(
         obs=z(capacity, obs_dim), actions=z(capacity, act_dim), rewards=z(capacity),
         next_obs=z(capacity, obs_dim), dones=z(capacity), success=z(capacity),
         ptr=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32),
-        discounts=z(capacity) if discounts else None,
     )
+    return DiscountedReplayBuffer(**fields, discounts=z(capacity)) if discounts else ReplayBuffer(**fields)
 
 
 def _keys(source) -> tuple[str, ...]:
-    has = source.discounts is not None if isinstance(source, ReplayBuffer) else "discounts" in source
+    has = isinstance(source, DiscountedReplayBuffer) if isinstance(source, ReplayBuffer) else "discounts" in source
     return ROW_KEYS + ("discounts",) if has else ROW_KEYS
 
 
@@ -62,7 +68,7 @@ def _check_transitions(buf: ReplayBuffer, tr: dict) -> int:
     missing = [k for k in ROW_KEYS if k not in tr]
     if missing:
         raise ValueError(f"transitions: missing keys {missing}, expected {list(ROW_KEYS)} (+ optional 'success')")
-    if buf.discounts is not None and "discounts" not in tr:
+    if isinstance(buf, DiscountedReplayBuffer) and "discounts" not in tr:
         raise ValueError("transitions: missing key 'discounts' (this buffer was created with discounts=True)")
     length = tr["rewards"].shape[0]
     for k in _keys(buf) + ("success",):
