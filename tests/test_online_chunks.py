@@ -31,7 +31,7 @@ ICFG = iql.IQLConfig(hidden_dims=(32, 32), num_critics=4, batch_size=32)
 SCFG = sac.SACConfig(hidden_dims=(32, 32), num_critics=4, batch_size=32)
 ENV = MetaWorldConfig(render=False, horizon=H)
 CFG = online.OnlineConfig(task="reach", env_steps=96, warm_start_steps=48, num_envs=2, num_workers=0,
-                          eval_every=96, eval_episodes=2, log_every=48, ckpt_every=48, success_bonus=10.0,
+                          eval_every=96, eval_episodes=2, eval_at_start=False, log_every=48, ckpt_every=48, success_bonus=10.0,
                           replay_capacity=256, action_chunk=CH, batch_mix="offline_failure_success")
 LAYOUT = {"instruction": E, "frame": W, "proprio": P}
 
@@ -54,9 +54,8 @@ def _offline_run(path, r_dir, chunk):
     save_transitions(os.path.join(path, "transitions.h5"), arrays, info)
 
 
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    root = str(tmp_path_factory.mktemp("online_chunks"))
+def make_runs(root, chunk_1_run=True):
+    """A reward run (random init) and offline runs with action_chunk CH (and 1): (r, o5, o1 or None)."""
     r_dir = os.path.join(root, "r")
     tc = RewardTrainConfig()
     ck = RunCheckpoints(r_dir, {"model": config_to_json(MODEL), "reward": config_to_json(tc),
@@ -66,7 +65,15 @@ def runs(tmp_path_factory):
     ck.close()
     o_dir, o1_dir = os.path.join(root, "o5"), os.path.join(root, "o1")
     _offline_run(o_dir, r_dir, CH)
-    _offline_run(o1_dir, r_dir, 1)
+    if chunk_1_run:
+        _offline_run(o1_dir, r_dir, 1)
+    return r_dir, o_dir, o1_dir if chunk_1_run else None
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = str(tmp_path_factory.mktemp("online_chunks"))
+    r_dir, o_dir, o1_dir = make_runs(root)
     full = os.path.join(root, "full")
     summary = online.train_online("reach", r_dir, o_dir, SCFG, CFG, full, progress=False, env_config=ENV)
     return {"root": root, "r": r_dir, "o": o_dir, "o1": o1_dir, "full": full, "summary": summary}
@@ -121,9 +128,9 @@ def test_chunked_run_fills_replay_with_chunk_rows(runs):
     np.testing.assert_allclose(np.asarray(buf.rewards[:H]), want, rtol=1e-5, atol=1e-5)
     assert float(np.std(step_r)) > 0
 
-    # the eval ran the mean chunks open loop, at step 0 and at the end
+    # the eval ran the mean chunks open loop at the end
     evals = [json.loads(l) for l in open(os.path.join(runs["full"], "metrics.jsonl")) if "eval/success" in l]
-    assert [e["env_step"] for e in evals] == [0, 96]
+    assert [e["env_step"] for e in evals] == [96] and np.isfinite(evals[0]["eval/reward_return"])
 
 
 def test_chunked_episode_end_with_success_is_terminal_and_padded(runs):
@@ -184,3 +191,4 @@ def test_offline_online_chunk_mismatch_is_refused(runs):
         online.train_online("reach", runs["r"], runs["o1"], SCFG, CFG, x, progress=False, env_config=ENV)
     with pytest.raises(ValueError, match="chunk_execution"):
         online.OnlineConfig(chunk_execution="closed_loop")
+
