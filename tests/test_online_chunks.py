@@ -31,8 +31,8 @@ ICFG = iql.IQLConfig(hidden_dims=(32, 32), num_critics=4, batch_size=32)
 SCFG = sac.SACConfig(hidden_dims=(32, 32), num_critics=4, batch_size=32)
 ENV = MetaWorldConfig(render=False, horizon=H)
 CFG = online.OnlineConfig(task="reach", env_steps=96, warm_start_steps=48, num_envs=2, num_workers=0,
-                          eval_every=96, eval_episodes=2, eval_at_start=False, log_every=48, ckpt_every=48, success_bonus=10.0,
-                          replay_capacity=256, action_chunk=CH, batch_mix="offline_failure_success")
+                          eval_every=96, eval_episodes=2, eval_at_start=False, log_every=48, ckpt_every=48,
+                          success_bonus=10.0, replay_capacity=256, action_chunk=CH, batch_mix="offline_failure_success")
 LAYOUT = {"instruction": E, "frame": W, "proprio": P}
 
 

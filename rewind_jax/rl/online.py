@@ -556,8 +556,8 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
     run_config["online"] = config_to_json(cfg)
     run_config["sac"] = config_to_json(sac_cfg)
     run_config["online_dims"] = {
-        "obs_dim": obs_dim, "act_dim": act_dim, "action_chunk": chunk, "obs_layout": {"instruction": int(text.shape[0]),
-                                                               "frame": fe.dim, "proprio": PROPRIO_DIM},
+        "obs_dim": obs_dim, "act_dim": act_dim, "action_chunk": chunk,
+        "obs_layout": {"instruction": int(text.shape[0]), "frame": fe.dim, "proprio": PROPRIO_DIM},
         "frame_encoder": fe.name, "instruction": instruction, "task": task, "horizon": horizon,
         "reward_ckpt": os.path.abspath(reward_ckpt) if reward_ckpt else None,
         "offline_ckpt": os.path.abspath(offline_ckpt)}
@@ -593,7 +593,8 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
         t_path = os.path.join(offline_ckpt, "transitions.h5")
         arrays, t_info = load_transitions(t_path)
         check_transition_chunks(arrays, t_info, chunk, sac_cfg.gamma, t_path)
-        offline = {k: jnp.asarray(arrays[k], jnp.float32) for k in rb.ROW_KEYS + (("discounts",) if chunk > 1 else ())}
+        keys_off = rb.ROW_KEYS + (("discounts",) if chunk > 1 else ())
+        offline = {k: jnp.asarray(arrays[k], jnp.float32) for k in keys_off}
 
     text_j = jnp.asarray(text)
     finish = functools.partial(_finish_episode_jit, model_cfg=model_cfg, source=cfg.reward_source,

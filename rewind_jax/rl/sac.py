@@ -263,7 +263,8 @@ def update(state: SACState, key: jax.Array, batches: dict) -> tuple[SACState, di
 
     batches: dict of ROW_KEYS with leading axes (utd, B) (e.g. a replay sample of utd * B rows reshaped),
     optionally 'discounts' (utd, B): the factor on the next-state value per row (gamma^h for an action
-    chunk that covered h env steps); without it the factor is ``gamma``. Jitted; ``state`` is donated. Metrics are scalars (critic ones averaged over the utd steps).
+    chunk that covered h env steps); without it the factor is ``gamma``. Jitted; ``state`` is donated.
+    Metrics are scalars (critic ones averaged over the utd steps).
     """
     cfg = state.config
     missing = [k for k in ROW_KEYS if k not in batches]
