@@ -28,6 +28,7 @@ model on every prefix plus the bonus on success, 50/25/25 offline / failure / su
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import os
 import sys
@@ -472,7 +473,10 @@ def make_env(cfg, max_steps: int):
     return env, env.close
 
 
+@functools.lru_cache(maxsize=8)
 def _round_fn(n: int, fractions: tuple, utd: int, batch: int):
+    """One learner round: n KL-regularised SAC updates (utd critic steps + 1 actor step each), every
+    batch drawn by ``replay.sample_by_outcome``, as one compiled scan (cached: a resume reuses it)."""
     from rewind_jax.rl import replay
 
     @jax.jit
@@ -522,7 +526,7 @@ def run_online(cfg) -> dict:
     cap = oc.replay_capacity or oc.env_steps
     run_config = config_to_json(cfg)
     run_config.update(reward_ckpt=os.path.abspath(reward_ckpt), offline_ckpt=os.path.abspath(offline_ckpt))
-    ckpt = RunCheckpoints(out, run_config, ignore_on_resume=("resume",))
+    ckpt = RunCheckpoints(out, run_config, ignore_on_resume=("resume", "koch_online.env_steps"))
     k0, k_run = jax.random.split(jax.random.PRNGKey(oc.seed))
     sac = chunked.create(k0, ccfg, actor_params=iql_state.actor.params, critic_params=iql_state.critic.params,
                          target_critic_params=iql_state.target_critic_params)

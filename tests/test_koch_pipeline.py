@@ -1,0 +1,71 @@
+"""The simulated-Koch preset end to end through train.py: scripted demos -> encode -> reward -> chunked
+IQL+AWR offline -> online KL-regularised chunked SAC with the learner thread, then an online resume.
+
+One child process runs every phase (shared compiles) with XLA's backend optimisation off, which makes
+the transformer updates compile in seconds on a CPU.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_koch_sim_pipeline_reward_offline_online_and_resume(tmp_path):
+    out = str(tmp_path)
+    common = ["--preset", "koch-sim-tiny", "--no-progress", f"--robot.data-dir={out}/data", "--robot.num-demos=3",
+              "--robot.reward-demos=2", "--robot.eval-demos=0", "--koch-online.replay-capacity=400"]
+    phases = [
+        ["--phase", "reward", "--out", f"{out}/reward", "--reward.steps=20", "--reward.eval-every=20",
+         "--reward.log-every=10", "--reward.steps-per-call=10"],
+        ["--phase", "offline", "--out", f"{out}/offline", "--reward-ckpt", f"{out}/reward",
+         "--koch-offline.steps=20", "--koch-offline.updates-per-call=10", "--koch-offline.log-every=10",
+         "--koch-offline.ckpt-every=20"],
+        ["--phase", "online", "--out", f"{out}/online", "--reward-ckpt", f"{out}/reward", "--offline-ckpt",
+         f"{out}/offline", "--koch-online.env-steps=240", "--koch-online.max-episode-steps=80",
+         "--koch-online.warm-start-steps=100", "--koch-online.gradient-steps-per-rollout=10"],
+    ]
+    resume = phases[2][:-4] + ["--koch-online.env-steps=320", "--koch-online.max-episode-steps=80",
+                               "--koch-online.warm-start-steps=100", "--koch-online.gradient-steps-per-rollout=10",
+                               "--resume"]
+    child = textwrap.dedent(f"""
+        import json, sys
+        sys.path.insert(0, {ROOT!r})
+        import train
+        res = [train.main(args + {common!r}) for args in {phases + [resume]!r}]
+        print("RESULT " + json.dumps(res, default=float))
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    lines = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+    assert p.returncode == 0 and lines, p.stdout[-4000:] + p.stderr[-6000:]
+    reward, offline, online, resumed = json.loads(lines[-1][len("RESULT "):])
+
+    # demos were recorded by scripted teleop and all succeeded; the reward model trained and was evaluated
+    assert "recorded 3 scripted demos" in p.stderr
+    assert reward["step"] == 20 and np.isfinite(reward["final_train_loss"])
+    assert os.listdir(f"{out}/reward/checkpoints/last")
+    # offline: labelled transitions of every demo step, chunked IQL ran its steps
+    data = np.load(f"{out}/offline/transitions.npz")
+    assert offline["step"] == 20 and offline["num_transitions"] == len(data["rewards"]) > 90
+    assert data["chunk_rows"].shape == (len(data["rewards"]), 10) and data["obs"].shape[1] == 384 + 64 + 12
+    assert data["rewards"].max() > 100  # the success bonus (125) on each demo's last step
+    assert np.all(np.abs(data["step_actions"]) <= 1.0)
+    # online: every rollout went to the learner, every round was timed, the logs show which params acted
+    assert online["env_steps"] == 240 and online["rollouts"] == 3 and online["rounds"] >= 3
+    recs = [json.loads(l) for l in open(f"{out}/online/metrics.jsonl")]
+    rollouts = [r for r in recs if "rollout/return" in r]
+    rounds = [r for r in recs if "round/seconds" in r]
+    timing = [r for r in recs if r.get("kind") == "rollout"]
+    assert len(rollouts) == 4 and all(np.isfinite(r["rollout/return"]) for r in rollouts)  # 3 + 1 resumed
+    assert [r["round/warm_start"] for r in rounds][:1] == [1.0] and any(r["round/warm_start"] == 0.0 for r in rounds)
+    assert any("train/critic_loss" in r and np.isfinite(r["train/critic_loss"]) for r in rounds)
+    assert len(timing) == 4 and all(r["seconds"] > 0 and "learner_version_at_end" in r for r in timing)
+    assert "[koch online] rollout 0:" in p.stderr and "[koch online] learner round 1:" in p.stderr
+    # resume continued from the checkpoint (240 steps, 3 rollouts of 80) to 320 with one more rollout
+    assert resumed["env_steps"] == 320 and resumed["rollouts"] == 1
