@@ -170,7 +170,8 @@ def sample_batch(key, target: Mapping[str, jax.Array], oxe: Mapping[str, jax.Arr
 
     target / oxe: ``TrajectoryStore.device_arrays()`` (as device arrays). Returns a dict with
     frames (R, F, D) float32, text (R, E), progress (R, F) float32 targets, mask (R, F) float32 loss
-    weights, and diagnostics (video_task, text_task, rewound, mismatched, rolled), where R = 2 * batch
+    weights, and diagnostics (video_task, text_task, rewound, mismatched, rolled, oxe: the row's text is
+    from the OXE part), where R = 2 * batch
     with rolled negatives, else batch. Task ids of OXE rows are offset by the target's task count.
     """
     with_oxe = oxe is not None
@@ -187,7 +188,8 @@ def sample_batch(key, target: Mapping[str, jax.Array], oxe: Mapping[str, jax.Arr
     mask = jnp.ones((b, f), jnp.float32).at[:, :cfg.loss_from_frame].set(0.0)
     out = dict(frames=rows["frames"], text=rows["text"], progress=rows["progress"], mask=mask,
                video_task=rows["video_task"], text_task=rows["text_task"], rewound=rows["rewound"],
-               mismatched=rows["mismatched"], rolled=jnp.zeros((b,), bool))
+               mismatched=rows["mismatched"], rolled=jnp.zeros((b,), bool),
+               oxe=jnp.arange(b) < (n_oxe if with_oxe else 0))
     if cfg.roll_negatives:
         shift = cfg.shift(with_oxe)
         r_video_task = jnp.roll(rows["video_task"], shift, axis=0)
@@ -197,6 +199,6 @@ def sample_batch(key, target: Mapping[str, jax.Array], oxe: Mapping[str, jax.Arr
         rolled = dict(frames=jnp.roll(rows["frames"], shift, axis=0), text=rows["text"],
                       progress=jnp.zeros_like(rows["progress"]), mask=r_mask, video_task=r_video_task,
                       text_task=rows["text_task"], rewound=jnp.roll(rows["rewound"], shift, axis=0),
-                      mismatched=jnp.zeros((b,), bool), rolled=jnp.ones((b,), bool))
+                      mismatched=jnp.zeros((b,), bool), rolled=jnp.ones((b,), bool), oxe=out["oxe"])
         out = {k: jnp.concatenate([out[k], rolled[k]], 0) for k in out}
     return out

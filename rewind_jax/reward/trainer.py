@@ -24,7 +24,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from rewind_jax import parallel
 from rewind_jax.data.clips import ClipSamplerConfig, sample_batch
 from rewind_jax.data.store import TrajectoryStore
-from rewind_jax.reward.loss import progress_loss
+from rewind_jax.reward.loss import progress_loss, release_group_loss
 from rewind_jax.reward.model import ReWiNDTransformer, RewardModelConfig, init_params, prefix_rewards
 
 
@@ -56,6 +56,9 @@ class RewardTrainConfig:
     """Held-out metric that selects the 'best' checkpoint (higher is better)."""
     num_devices: int | None = None
     """Devices in the data-parallel mesh (None = all)."""
+    loss_weighting: Literal["mean", "release"] = "mean"
+    """'mean': plain mean MSE over frames 1..15 of all rows; 'release': the release's four-group weighting
+    (rewind_jax/reward/loss.py)."""
     dropout_rng: Literal["rbg", "threefry"] = "rbg"
     """PRNG behind the dropout masks: 'rbg' is much cheaper on GPUs (the masks are ~0.5G random values
     per paper-size step); 'threefry' gives masks that are identical under any sharding of the batch."""
@@ -116,7 +119,12 @@ def _shard_batch(setup: _Setup, batch):
 def _loss(setup: _Setup, params, batch, dropout_key, deterministic):
     pred = setup.model.apply({"params": params}, batch["frames"], batch["text"],
                              deterministic=deterministic, rngs={"dropout": dropout_key})
-    return progress_loss(pred, batch["progress"], batch["mask"]), pred
+    if setup.train_cfg.loss_weighting == "release":
+        loss = release_group_loss(pred, batch["progress"], batch["mask"], batch["oxe"], batch["rolled"],
+                                  batch["mismatched"])
+    else:
+        loss = progress_loss(pred, batch["progress"], batch["mask"])
+    return loss, pred
 
 
 def _update(setup: _Setup, state: RewardTrainState, batch, rng, k_drop):
