@@ -102,6 +102,9 @@ class PolicyArgs:
     """first eval seed offset"""
     out: Optional[str] = None
     """output folder; if not given: CKPT/eval/TASK"""
+    instruction_store: Optional[str] = None
+    """TrajectoryStore holding the instruction's embedding, so MiniLM is not needed (default: the online
+    run's own --online.instruction-store when evaluating its task)"""
 
 
 Command = Union[
@@ -241,7 +244,7 @@ def run_policy(a: PolicyArgs) -> dict:
         raise EvalError(f"--episodes: expected at least 1, found {a.episodes}")
     out = a.out or os.path.join(a.ckpt, "eval", a.task)
     result = dict(evaluate_policy(a.ckpt, a.task, a.episodes, which=a.which, seed=a.seed, video=a.video,
-                                  out_dir=out))
+                                  out_dir=out, instruction_store=a.instruction_store))
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "metrics.json")
     with open(path, "w") as f:

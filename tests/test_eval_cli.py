@@ -231,8 +231,8 @@ def test_policy_not_built_then_forwarded(tmp_path, monkeypatch, capsys):
 
     calls = []
 
-    def evaluate_policy(run_dir, task, episodes, *, which, seed, video, out_dir):
-        calls.append((run_dir, task, episodes, which, seed, video, out_dir))
+    def evaluate_policy(run_dir, task, episodes, *, which, seed, video, out_dir, instruction_store):
+        calls.append((run_dir, task, episodes, which, seed, video, out_dir, instruction_store))
         return {"success_rate": 0.5, "mean_length": 120.0, "episodes": episodes}
 
     fake = types.ModuleType("rewind_jax.eval.policy_eval")
@@ -240,7 +240,7 @@ def test_policy_not_built_then_forwarded(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "rewind_jax.eval.policy_eval", fake)
     res = eval_cli.main(argv)
     out = str(tmp_path / "o1" / "eval" / "window-close")
-    assert calls == [(str(tmp_path / "o1"), "window-close", 3, "best", 0, True, out)]
+    assert calls == [(str(tmp_path / "o1"), "window-close", 3, "best", 0, True, out, None)]
     with open(os.path.join(out, "metrics.json")) as f:
         assert json.load(f) == {"success_rate": 0.5, "mean_length": 120.0, "episodes": 3}
     assert res["files"]["metrics"] == os.path.join(out, "metrics.json")

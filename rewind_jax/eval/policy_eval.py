@@ -52,13 +52,16 @@ def _restore(run_dir: str, which: str):
 
 def evaluate_policy(run_dir: str, task: str, episodes: int, *, which: str = "last", seed: int = 0,
                     video: bool = False, out_dir: str | None = None, frame_encoder_path: str | None = None,
-                    num_envs: int = 10, num_workers: int | None = None, env_config=None) -> dict:
+                    num_envs: int = 10, num_workers: int | None = None, env_config=None,
+                    instruction_store: str | None = None) -> dict:
     """Run ``episodes`` deterministic episodes of the run's policy on ``task``.
 
     Returns {"success_rate", "mean_length", "env_return", "reward_return" (when the run names a reward
     checkpoint), "successes", "lengths", "env_returns", "reward_returns", "seeds", "run_kind", "which",
     "frame_encoder", "instruction", "files": {"video": path} when video}. Offline runs have only a
     'last' checkpoint ('best' falls back to it); online runs keep 'best' (policy at the best eval).
+    ``instruction_store``: a TrajectoryStore holding the instruction's embedding (no text encoder run);
+    default: the online run's own ``instruction_store`` when evaluating its task.
     """
     import jax.numpy as jnp
 
@@ -89,8 +92,9 @@ def evaluate_policy(run_dir: str, task: str, episodes: int, *, which: str = "las
     fe = frame_encoder_for(fe_kind, frame_name, frame_dim, frame_encoder_path or online.get("frame_encoder_path"),
                            online.get("frame_encoder_dtype", "float32"), where=f"policy in {run_dir}")
     same_task = kind == "online" and dims.get("task") == task
+    store = instruction_store or (online.get("instruction_store") if same_task else None)
     instruction, text = instruction_embedding(task, dims.get("instruction") if same_task else None,
-                                              trained_on=text_on)
+                                              trained_on=text_on, store=store)
     want = text.shape[0] + fe.dim + PROPRIO_DIM
     if want != dims["obs_dim"]:
         raise ValueError(f"{run_dir}: policy obs_dim {dims['obs_dim']}, but instruction {text.shape[0]} + frame "
