@@ -66,14 +66,14 @@ def test_bridge_moves_a_simulated_joint_and_reads_it_back_loopback():
 
 def test_bridge_drives_the_sim_through_a_pty():
     with SimRig(KochSimConfig(image_size=0), transport="pty", leaders=False) as rig:
-        goal = rig.followers.read()
+        goal = rig.followers.read(retries=3)
         target = goal.copy()
         target[3] -= 25.0  # left wrist_flex
         t_end = time.monotonic() + 5.0
         rig.followers.send(target)
         while time.monotonic() < t_end:
             time.sleep(0.05)
-            got = rig.followers.read()
+            got = rig.followers.read(retries=3)
             if abs(got[3] - target[3]) < 2.0:
                 break
         assert abs(got[3] - target[3]) < 2.0, (got[3], target[3])

@@ -189,6 +189,9 @@ class KochSimWorld:
                 lo, hi = self.model.actuator_ctrlrange[a]
                 self.data.ctrl[a] = np.clip(SM.ticks_to_rad(m.target), lo, hi)
 
+    MAX_CATCH_UP_S = 0.1
+    """Wall-clock mode: at most this much physics per call; a host that fell further behind drops the rest."""
+
     def advance_to(self, t: float) -> int:
         """Step physics until data.time reaches ``t`` (s); returns the number of steps taken."""
         import mujoco
@@ -197,6 +200,11 @@ class KochSimWorld:
             n = int(np.floor((t - self.data.time) / self.model.opt.timestep + 1e-6))
             if n <= 0:
                 return 0
+            if not isinstance(self.clock, SimClock):
+                cap = int(self.MAX_CATCH_UP_S / self.model.opt.timestep)
+                if n > cap:  # a loaded host: drop the time it cannot simulate rather than stall the bus
+                    self.data.time = t - cap * self.model.opt.timestep
+                    n = cap
             self._apply_controls()
             mujoco.mj_step(self.model, self.data, nstep=n)
             for ch in self.chains.values():
@@ -440,7 +448,7 @@ class SimRig:
     """
 
     def __init__(self, config: KochSimConfig = KochSimConfig(), transport: str = "loopback", leaders: bool = True,
-                 num_episodes: int | None = None, fps: float = 30.0, seed: int = 0, timeout_s: float = 0.05):
+                 num_episodes: int | None = None, fps: float = 30.0, seed: int = 0, timeout_s: float | None = None):
         from rewind_jax.envs.koch.arm import Arm, ArmConfig, ArmGroup
         from rewind_jax.envs.koch.bus import BusConfig
 
@@ -455,6 +463,8 @@ class SimRig:
             self.operator.on_reset.append(self.leader.plan)
         self._ptys: list[PtySimulator] = []
         cal = SM.sim_calibration()
+        if timeout_s is None:  # a pty's server thread shares the host (and the GIL) with the bridge
+            timeout_s = 0.05 if transport == "loopback" else 0.5
 
         def arms(kind, chains):
             out = []
