@@ -19,7 +19,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_koch_sim_pipeline_reward_offline_online_and_resume(tmp_path):
     out = str(tmp_path)
     common = ["--preset", "koch-sim-tiny", "--no-progress", f"--robot.data-dir={out}/data", "--robot.num-demos=3",
-              "--robot.reward-demos=2", "--robot.eval-demos=0", "--koch-online.replay-capacity=400"]
+              "--robot.reward-demos=2", "--robot.eval-demos=0", "--koch-online.replay-capacity=400",
+              "--model.num-layers=1"]
     phases = [
         ["--phase", "reward", "--out", f"{out}/reward", "--reward.steps=20", "--reward.eval-every=20",
          "--reward.log-every=10", "--reward.steps-per-call=10"],
