@@ -93,20 +93,24 @@ def main(argv: list[str] | None = None):
     from rewind_jax.distributed import maybe_initialize
     maybe_initialize()  # multi-host runs: JAX_COORDINATOR_ADDRESS etc. (docs/multihost.md); else a no-op
     if cfg.preset.startswith("koch"):  # the real-robot recipe (chunked policy, learner thread): docs/koch.md
-        from rewind_jax.koch_pipeline import run_phase
-        summary = run_phase(cfg)
+        from rewind_jax import koch_pipeline as kp
+        summary = _dispatch(cfg, kp.run_reward, kp.run_offline, kp.run_online, "koch ")
         print(summary)
         return summary
+    return _dispatch(cfg, run_reward, run_offline, run_online, "")
+
+
+def _dispatch(cfg, reward, offline, online, kind: str):
     if cfg.phase == "reward":
-        return run_reward(cfg)
+        return reward(cfg)
     if cfg.phase == "offline":
         if cfg.reward_ckpt is None and not cfg.resume:
-            raise SystemExit("--phase offline needs --reward-ckpt RUN_DIR (a reward run folder)")
-        return run_offline(cfg)
+            raise SystemExit(f"--phase offline needs --reward-ckpt RUN_DIR (the {kind}reward run folder)")
+        return offline(cfg)
     if cfg.phase == "online":
         if cfg.offline_ckpt is None and not cfg.resume:
-            raise SystemExit("--phase online needs --offline-ckpt RUN_DIR (an offline run folder)")
-        return run_online(cfg)
+            raise SystemExit(f"--phase online needs --offline-ckpt RUN_DIR (the {kind}offline run folder)")
+        return online(cfg)
     raise SystemExit(f"--phase {cfg.phase}: unknown phase")
 
 

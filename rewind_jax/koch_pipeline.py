@@ -687,18 +687,3 @@ def run_online(cfg) -> dict:
     logger.log(int(final["env_steps"]), {k: float(v) for k, v in summary.items()}, phase="koch_online_summary")
     logger.close()
     return summary
-
-
-def run_phase(cfg) -> dict:
-    """train.py's koch dispatch: the phase of ``cfg`` (a configs.Config with a koch preset)."""
-    if cfg.phase == "reward":
-        return run_reward(cfg)
-    if cfg.phase == "offline":
-        if cfg.reward_ckpt is None and not cfg.resume:
-            raise SystemExit("--phase offline needs --reward-ckpt RUN_DIR (a koch reward run folder)")
-        return run_offline(cfg)
-    if cfg.phase == "online":
-        if cfg.offline_ckpt is None and not cfg.resume:
-            raise SystemExit("--phase online needs --offline-ckpt RUN_DIR (a koch offline run folder)")
-        return run_online(cfg)
-    raise SystemExit(f"--phase {cfg.phase}: unknown phase")
