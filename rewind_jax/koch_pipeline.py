@@ -225,7 +225,9 @@ def _frame_encoder(robot: RobotConfig):
     from rewind_jax.envs.koch.sim import KochSimWorld
     if robot.encoder == "state":
         return load_frame_encoder("state", state_dim=KochSimWorld.STATE_DIM, width=robot.state_width)
-    return load_frame_encoder("dinov2", robot.dinov2_weights)
+    # simulated cameras render image_size squares: crop the centre 224 (or the whole frame when smaller)
+    crop = min(224, robot.image_size) if robot.sim else 224
+    return load_frame_encoder("dinov2", robot.dinov2_weights, crop=crop)
 
 
 def encoded_stores(robot: RobotConfig, split: str = "episodes") -> dict:

@@ -70,3 +70,55 @@ def test_koch_sim_pipeline_reward_offline_online_and_resume(tmp_path):
     assert "[koch online] rollout 0:" in p.stderr and "[koch online] learner round 1:" in p.stderr
     # resume continued from the checkpoint (240 steps, 3 rollouts of 80) to 320 with one more rollout
     assert resumed["env_steps"] == 320 and resumed["rollouts"] == 1
+
+
+def test_koch_sim_dinov2_views_reward_and_offline(tmp_path):
+    """The camera path: both simulated views rendered, encoded separately by a (tiny, random) DINOv2 and
+    used as separate videos by the reward model, two view tokens in the chunked policy input, and
+    online rollouts that render and encode both cameras every step."""
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+    torch.manual_seed(0)
+    dino = str(tmp_path / "dino")
+    Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=1, num_attention_heads=4, intermediate_size=64,
+                             image_size=56, patch_size=14)).eval().save_pretrained(dino)
+    out = str(tmp_path)
+    common = ["--preset", "koch-sim-tiny", "--no-progress", f"--robot.data-dir={out}/data", "--robot.num-demos=2",
+              "--robot.reward-demos=2", "--robot.eval-demos=0", "--robot.encoder=dinov2",
+              f"--robot.dinov2-weights={dino}", "--robot.image-size=56", "--model.num-layers=1", "--model.frame-dim=32"]
+    phases = [
+        ["--phase", "reward", "--out", f"{out}/reward", "--reward.steps=10", "--reward.eval-every=10",
+         "--reward.log-every=10", "--reward.steps-per-call=10"],
+        ["--phase", "offline", "--out", f"{out}/offline", "--reward-ckpt", f"{out}/reward",
+         "--koch-offline.steps=10", "--koch-offline.updates-per-call=10", "--koch-offline.log-every=10",
+         "--koch-offline.ckpt-every=10", "--chunked.token-dims", "384", "32", "32", "12"],
+        ["--phase", "online", "--out", f"{out}/online", "--reward-ckpt", f"{out}/reward", "--offline-ckpt",
+         f"{out}/offline", "--koch-online.env-steps=120", "--koch-online.max-episode-steps=60",
+         "--koch-online.warm-start-steps=60", "--koch-online.gradient-steps-per-rollout=5",
+         "--koch-online.replay-capacity=200", "--chunked.token-dims", "384", "32", "32", "12"],
+    ]
+    child = textwrap.dedent(f"""
+        import json, sys
+        sys.path.insert(0, {ROOT!r})
+        import train
+        from rewind_jax.koch_pipeline import encoded_stores
+        res = [train.main(args + {common!r}) for args in {phases!r}]
+        cfg = train.parse({phases[0] + common!r})
+        stores = encoded_stores(cfg.robot)
+        res.append({{v: [s.num_trajectories, s.frame_dim, s.metadata.get("frame_encoder")] for v, s in stores.items()}})
+        print("RESULT " + json.dumps(res, default=float))
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    lines = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+    assert p.returncode == 0 and lines, p.stdout[-4000:] + p.stderr[-6000:]
+    reward, offline, online, stores = json.loads(lines[-1][len("RESULT "):])
+    assert set(stores) == {"top", "side"}
+    assert all(n == 2 and d == 32 and name.startswith("dinov2") for n, d, name in stores.values()), stores
+    assert reward["step"] == 10 and np.isfinite(reward["final_train_loss"])
+    data = np.load(f"{out}/offline/transitions.npz")
+    assert offline["step"] == 10 and data["obs"].shape[1] == 384 + 2 * 32 + 12  # language, two views, proprio
+    # online: rendered frames of both cameras encoded every step, the learner trained after the warm start
+    assert online["env_steps"] == 120 and online["rollouts"] == 2
+    rounds = [json.loads(l) for l in open(f"{out}/online/metrics.jsonl") if "round/seconds" in l]
+    assert any("train/critic_loss" in r and np.isfinite(r["train/critic_loss"]) for r in rounds)
