@@ -16,6 +16,22 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def _run_phases(phases, common, after=""):
+    """train.main(phase + common) for every phase in one child process (XLA backend optimisation off),
+    then the ``after`` code (may append to ``res``); returns (the process, res)."""
+    child = textwrap.dedent(f"""
+        import json, sys
+        sys.path.insert(0, {ROOT!r})
+        import train
+        res = [train.main(args + {common!r}) for args in {phases!r}]
+    """) + textwrap.dedent(after) + 'print("RESULT " + json.dumps(res, default=float))\n'
+    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0", JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    lines = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
+    assert p.returncode == 0 and lines, p.stdout[-4000:] + p.stderr[-6000:]
+    return p, json.loads(lines[-1][len("RESULT "):])
+
+
 def test_koch_sim_pipeline_reward_offline_online_and_resume(tmp_path):
     out = str(tmp_path)
     common = ["--preset", "koch-sim-tiny", "--no-progress", f"--robot.data-dir={out}/data", "--robot.num-demos=3",
@@ -34,18 +50,7 @@ def test_koch_sim_pipeline_reward_offline_online_and_resume(tmp_path):
     resume = phases[2][:-4] + ["--koch-online.env-steps=320", "--koch-online.max-episode-steps=80",
                                "--koch-online.warm-start-steps=100", "--koch-online.gradient-steps-per-rollout=10",
                                "--resume"]
-    child = textwrap.dedent(f"""
-        import json, sys
-        sys.path.insert(0, {ROOT!r})
-        import train
-        res = [train.main(args + {common!r}) for args in {phases + [resume]!r}]
-        print("RESULT " + json.dumps(res, default=float))
-    """)
-    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0", JAX_PLATFORMS="cpu")
-    p = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    lines = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
-    assert p.returncode == 0 and lines, p.stdout[-4000:] + p.stderr[-6000:]
-    reward, offline, online, resumed = json.loads(lines[-1][len("RESULT "):])
+    p, (reward, offline, online, resumed) = _run_phases(phases + [resume], common)
 
     # demos were recorded by scripted teleop and all succeeded; the reward model trained and was evaluated
     assert "recorded 3 scripted demos" in p.stderr
@@ -97,22 +102,12 @@ def test_koch_sim_dinov2_views_reward_and_offline(tmp_path):
          "--koch-online.warm-start-steps=60", "--koch-online.gradient-steps-per-rollout=5",
          "--koch-online.replay-capacity=200", "--chunked.token-dims", "384", "32", "32", "12"],
     ]
-    child = textwrap.dedent(f"""
-        import json, sys
-        sys.path.insert(0, {ROOT!r})
-        import train
+    after = f"""
         from rewind_jax.koch_pipeline import encoded_stores
-        res = [train.main(args + {common!r}) for args in {phases!r}]
-        cfg = train.parse({phases[0] + common!r})
-        stores = encoded_stores(cfg.robot)
+        stores = encoded_stores(train.parse({phases[0] + common!r}).robot)
         res.append({{v: [s.num_trajectories, s.frame_dim, s.metadata.get("frame_encoder")] for v, s in stores.items()}})
-        print("RESULT " + json.dumps(res, default=float))
-    """)
-    env = dict(os.environ, XLA_FLAGS="--xla_backend_optimization_level=0", JAX_PLATFORMS="cpu")
-    p = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=600, cwd=ROOT)
-    lines = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
-    assert p.returncode == 0 and lines, p.stdout[-4000:] + p.stderr[-6000:]
-    reward, offline, online, stores = json.loads(lines[-1][len("RESULT "):])
+    """
+    _, (reward, offline, online, stores) = _run_phases(phases, common, after)
     assert set(stores) == {"top", "side"}
     assert all(n == 2 and d == 32 and name.startswith("dinov2") for n, d, name in stores.values()), stores
     assert reward["step"] == 10 and np.isfinite(reward["final_train_loss"])
