@@ -643,7 +643,7 @@ def run_online(cfg) -> dict:
     # (on a buffer that went through insert and on a round's output too: those arrays may differ in
     # placement from fresh ones, and each difference is its own compile)
     empty = {k: jnp.zeros((horizon,) + v.shape[1:], jnp.float32) for k, v in offline.items()}
-    buf_w = replay.insert(jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), state["replay"]), empty, 0)
+    buf_w = replay.insert(nets.copy_tree(state["replay"]), empty, 0)
     k_w = jax.random.split(state["rng"])  # committed like the learner's keys
     sac_w, _ = round_fn(state["sac"], buf_w, offline, k_w[0])
     jax.block_until_ready(round_fn(sac_w, buf_w, offline, k_w[1]))

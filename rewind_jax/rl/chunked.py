@@ -310,20 +310,6 @@ class ChunkedSACState(flax.struct.PyTreeNode):
     config: ChunkedConfig = flax.struct.field(pytree_node=False)
 
 
-def _copy(tree):
-    # fresh buffers: the state is donated, and one buffer may not be donated twice
-    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
-
-
-def _check_like(name: str, given, expected) -> None:
-    g = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in jax.tree_util.tree_flatten_with_path(given)[0]}
-    e = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in jax.tree_util.tree_flatten_with_path(expected)[0]}
-    if g != e:
-        bad = sorted(set(g.items()) ^ set(e.items()))[:4]
-        raise ValueError(f"{name}: parameter tree differs from this config's network at {bad} "
-                         "(token_dims, chunk_len, act_dim, d_model, ff_dim and num_critics must match)")
-
-
 @functools.lru_cache(maxsize=16)
 def _static_parts(cfg: ChunkedConfig):
     # the same module / optimizer objects for equal configs: they are TrainState metadata, so fresh ones
@@ -355,23 +341,15 @@ def create(key: jax.Array, cfg: ChunkedConfig = ChunkedConfig(), actor_params=No
     actor, critic, actor_tx, critic_tx = _static_parts(cfg)
     a_params, c_params = _init_params(cfg.token_dims, cfg.chunk_len, cfg.act_dim, cfg.d_model, cfg.num_heads,
                                       cfg.ff_dim, cfg.num_critics)(k_actor, k_critic, obs, act)
-    if actor_params is not None:
-        _check_like("actor_params", actor_params, a_params)
-        a_params = _copy(actor_params)
-    if critic_params is not None:
-        _check_like("critic_params", critic_params, c_params)
-        c_params = _copy(critic_params)
-    if target_critic_params is not None:
-        _check_like("target_critic_params", target_critic_params, c_params)
-        target = _copy(target_critic_params)
-    else:
-        target = _copy(c_params)
+    a_params, c_params, target = nets.warm_start(
+        a_params, c_params, actor_params, critic_params, target_critic_params,
+        hint="(token_dims, chunk_len, act_dim, d_model, ff_dim and num_critics must match)")
     return ChunkedSACState(
         # int32 steps from the start: a Python-int step would compile ``update`` a second time
         actor=nets.new_train_state(actor.apply, a_params, actor_tx),
         critic=nets.new_train_state(critic.apply, c_params, critic_tx),
         target_critic_params=target,
-        prior_actor_params=_copy(a_params),
+        prior_actor_params=nets.copy_tree(a_params),
         kl_alpha=jnp.asarray(cfg.kl_alpha, jnp.float32),
         step=jnp.zeros((), jnp.int32),
         config=cfg,

@@ -132,7 +132,7 @@ def create(key: jax.Array, cfg: chunked.ChunkedConfig = chunked.ChunkedConfig(),
         actor=nets.new_train_state(actor.apply, a, tx),
         critic=nets.new_train_state(critic.apply, c, tx),
         value=nets.new_train_state(value.apply, v, tx),
-        target_critic_params=jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), c),
+        target_critic_params=nets.copy_tree(c),
         step=jnp.zeros((), jnp.int32), config=cfg, iql=iql_cfg)
 
 

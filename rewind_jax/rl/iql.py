@@ -148,7 +148,7 @@ def create(key: jax.Array, obs_dim: int, act_dim: int, cfg: IQLConfig = IQLConfi
         value=nets.new_train_state(value.apply, value.init(k_value, obs)["params"],
                                    nets.cached_adam(cfg.lr, fused=cfg.fused_optimizer)),
         # a separate buffer: the state is donated, and one buffer may not be donated twice
-        target_critic_params=jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), critic_params),
+        target_critic_params=nets.copy_tree(critic_params),
         step=jnp.zeros((), jnp.int32),
         config=cfg,
     )

@@ -245,6 +245,38 @@ def new_train_state(apply_fn, params, tx) -> TrainState:
                       opt_state=tx.init(params))
 
 
+def copy_tree(tree):
+    """The same arrays in fresh buffers (a donated state may not hold one buffer twice)."""
+    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
+
+
+def check_like(name: str, given, expected, hint: str) -> None:
+    """Raise ValueError unless ``given`` has exactly the structure and leaf shapes of ``expected``."""
+    gs = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in jax.tree_util.tree_flatten_with_path(given)[0]}
+    es = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in jax.tree_util.tree_flatten_with_path(expected)[0]}
+    if gs.keys() != es.keys():
+        extra, missing = sorted(gs.keys() - es.keys()), sorted(es.keys() - gs.keys())
+        raise ValueError(f"{name}: parameter tree differs: unexpected {extra[:4]}, missing {missing[:4]} {hint}")
+    for p, shape in es.items():
+        if gs[p] != shape:
+            raise ValueError(f"{name}{p}: found shape {gs[p]}, expected {shape} {hint}")
+
+
+def warm_start(fresh_actor, fresh_critic, actor_params=None, critic_params=None, target_critic_params=None, *,
+               hint: str = ""):
+    """(actor, critic, target critic) params for a new state: the given pre-trained trees (checked
+    against the freshly initialised ones, copied into fresh buffers) or the fresh ones; the target
+    defaults to a copy of the critic."""
+    for name, given, fresh in (("actor_params", actor_params, fresh_actor), ("critic_params", critic_params, fresh_critic),
+                               ("target_critic_params", target_critic_params, fresh_critic)):
+        if given is not None:
+            check_like(name, given, fresh, hint)
+    actor = copy_tree(actor_params) if actor_params is not None else fresh_actor
+    critic = copy_tree(critic_params) if critic_params is not None else fresh_critic
+    target = copy_tree(target_critic_params if target_critic_params is not None else critic)
+    return actor, critic, target
+
+
 def check_config(config, checks) -> None:
     """Raise ValueError "<Config>.<field>: found ..., expected ..." for the first (field, ok, expected)
     in ``checks`` whose ok is False."""

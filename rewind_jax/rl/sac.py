@@ -114,26 +114,6 @@ def critic_module(cfg: SACConfig, num_members: int) -> nets.CriticEnsemble:
     return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, dtype=cfg.compute_dtype)
 
 
-def _copy(tree):
-    # fresh buffers: the state is donated, and one buffer may not be donated twice
-    return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), tree)
-
-
-def _check_like(name: str, given, expected):
-    """Raise unless ``given`` has exactly the structure and leaf shapes of ``expected``."""
-    g = jax.tree_util.tree_flatten_with_path(given)[0]
-    e = jax.tree_util.tree_flatten_with_path(expected)[0]
-    gs = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in g}
-    es = {jax.tree_util.keystr(p): tuple(jnp.shape(x)) for p, x in e}
-    hint = "(hidden_dims, layer_norm, num_critics, obs_dim and act_dim must match the offline networks)"
-    if gs.keys() != es.keys():
-        extra, missing = sorted(gs.keys() - es.keys()), sorted(es.keys() - gs.keys())
-        raise ValueError(f"{name}: parameter tree differs: unexpected {extra[:4]}, missing {missing[:4]} {hint}")
-    for p, shape in es.items():
-        if gs[p] != shape:
-            raise ValueError(f"{name}{p}: found shape {gs[p]}, expected {shape} {hint}")
-
-
 def create(
     key: jax.Array,
     obs_dim: int,
@@ -156,26 +136,17 @@ def create(
     obs = jnp.zeros((1, obs_dim), jnp.float32)
     act = jnp.zeros((1, act_dim), jnp.float32)
     actor, critic = actor_module(cfg, act_dim), critic_module(cfg, cfg.num_critics)
-    fresh_actor = actor.init(k_actor, obs)["params"]
-    fresh_critic = critic.init(k_critic, obs, act)["params"]
-    if actor_params is not None:
-        _check_like("actor_params", actor_params, fresh_actor)
-        fresh_actor = _copy(actor_params)
-    if critic_params is not None:
-        _check_like("critic_params", critic_params, fresh_critic)
-        fresh_critic = _copy(critic_params)
-    if target_critic_params is not None:
-        _check_like("target_critic_params", target_critic_params, fresh_critic)
-        target = _copy(target_critic_params)
-    else:
-        target = _copy(fresh_critic)
+    fresh_actor, fresh_critic, target = nets.warm_start(
+        actor.init(k_actor, obs)["params"], critic.init(k_critic, obs, act)["params"], actor_params, critic_params,
+        target_critic_params, hint="(hidden_dims, layer_norm, num_critics, obs_dim and act_dim must match the "
+                                   "offline networks)")
     temp = {"log_temperature": jnp.log(jnp.asarray(cfg.init_temperature, jnp.float32))}
     return SACState(
         actor=nets.new_train_state(actor.apply, fresh_actor, nets.cached_adam(cfg.actor_lr, fused=cfg.fused_optimizer)),
         critic=nets.new_train_state(critic.apply, fresh_critic, nets.cached_adam(cfg.critic_lr, fused=cfg.fused_optimizer)),
         temperature=nets.new_train_state(_temperature_apply, temp, nets.cached_adam(cfg.temperature_lr)),
         target_critic_params=target,
-        prior_actor_params=_copy(fresh_actor) if cfg.kl_alpha is not None else None,
+        prior_actor_params=nets.copy_tree(fresh_actor) if cfg.kl_alpha is not None else None,
         step=jnp.zeros((), jnp.int32),
         config=cfg,
     )
