@@ -70,9 +70,9 @@ def main():
     # MetaWorld-like target data (20 tasks x 5 demos x ~32 frames) and an OXE-like store.
     target = synthetic_store(num_tasks=20, demos_per_task=5, min_length=32, max_length=32,
                              frame_dim=model.frame_dim, text_dim=model.text_dim, instructions_per_task=5)
-    oxe = synthetic_store(seed=1, num_tasks=200 if args.quick else 2000, demos_per_task=1, min_length=16,
-                          max_length=16, frame_dim=model.frame_dim, text_dim=model.text_dim,
-                          instructions_per_task=1, task_prefix="oxe")
+    oxe = None if args.no_oxe else synthetic_store(
+        seed=1, num_tasks=200 if args.quick else 2000, demos_per_task=1, min_length=16, max_length=16,
+        frame_dim=model.frame_dim, text_dim=model.text_dim, instructions_per_task=1, task_prefix="oxe")
     results = {"device": device_info(), "batch": batch, "rows_per_step": 2 * batch, "frames": 16,
                "dropout_rng": args.dropout_rng,
                "params": None, "steps_per_call": spc, "runs": []}
@@ -89,18 +89,14 @@ def main():
 
         t_call = timed(run_e2e, reps)
         print(f"end to end (oxe={with_oxe}): {spc / t_call:.1f} steps/s", flush=True)
-        flops = float("nan")
-        if args.no_cost_analysis:
-            results["runs"].append({"mode": "end_to_end", "oxe_mix": with_oxe, "steps_per_s": spc / t_call})
-            continue
-        # Cost of one step from XLA's own count (forward + backward + optimizer + sampling).
-        lowered = jax.jit(lambda s, t, o: _step(tr.setup, s, t, o)).lower(holder["s"], tr.target, tr.oxe)
-        compiled = lowered.compile()
-        ca = compiled.cost_analysis()
-        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-        flops = float(ca.get("flops", float("nan"))) if ca else float("nan")
-        results["runs"].append({"mode": "end_to_end", "oxe_mix": with_oxe,
-                                "steps_per_s": spc / t_call, "xla_cost_analysis_flops": flops})
+        run = {"mode": "end_to_end", "oxe_mix": with_oxe, "steps_per_s": spc / t_call}
+        if not args.no_cost_analysis:
+            # Cost of one step from XLA's own count (forward + backward + optimizer + sampling).
+            lowered = jax.jit(lambda s, t, o: _step(tr.setup, s, t, o)).lower(holder["s"], tr.target, tr.oxe)
+            ca = lowered.compile().cost_analysis()
+            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+            run["xla_cost_analysis_flops"] = float(ca.get("flops", float("nan"))) if ca else float("nan")
+        results["runs"].append(run)
 
     # The step alone: one pre-sampled batch, repeated (no sampling in the timed call).
     tr = RewardTrainer(model, sampler, train_cfg, target, None)

@@ -189,7 +189,7 @@ def sample_batch(key, target: Mapping[str, jax.Array], oxe: Mapping[str, jax.Arr
     out = dict(frames=rows["frames"], text=rows["text"], progress=rows["progress"], mask=mask,
                video_task=rows["video_task"], text_task=rows["text_task"], rewound=rows["rewound"],
                mismatched=rows["mismatched"], rolled=jnp.zeros((b,), bool),
-               oxe=jnp.arange(b) < (n_oxe if with_oxe else 0))
+               oxe=jnp.arange(b) < n_oxe)  # n_oxe is 0 without an OXE store
     if cfg.roll_negatives:
         shift = cfg.shift(with_oxe)
         r_video_task = jnp.roll(rows["video_task"], shift, axis=0)
