@@ -22,3 +22,40 @@ def write_result(result: dict, out: str) -> None:
     with open(out, "w") as f:
         json.dump(result, f, indent=2)
     print(json.dumps(result, indent=2))
+
+
+def trace_call(fn, out_dir: str) -> str | None:
+    """Run ``fn()`` (already compiled and warm) under the JAX profiler and return the perfetto trace path
+    (``out_dir/.../perfetto_trace.json.gz``), or None when the profiler wrote none."""
+    import glob
+    with jax.profiler.trace(out_dir, create_perfetto_trace=True):
+        jax.block_until_ready(fn())
+    found = sorted(glob.glob(os.path.join(out_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+    return found[-1] if found else None
+
+
+def kernel_summary(trace_path: str, top: int = 40, per: int = 1) -> dict:
+    """Device-side time by kernel name from a perfetto trace: total busy time, the span from the first
+    kernel's start to the last one's end (busy / span = how full the GPU stream was), the kernel count
+    and the ``top`` kernels by time. ``per`` divides counts and times (e.g. steps in the traced call)."""
+    import collections
+    import gzip
+    import json
+    with gzip.open(trace_path, "rt") as f:
+        t = json.load(f)
+    events = t["traceEvents"] if isinstance(t, dict) else t
+    names = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev = {pid for pid, n in names.items() if "/device:" in n}
+    ks = [e for e in events if e.get("ph") == "X" and e.get("pid") in dev and "dur" in e]
+    if not ks:
+        return {"error": f"no device events in {trace_path}", "processes": sorted(set(names.values()))}
+    by = collections.defaultdict(lambda: [0, 0.0])
+    for e in ks:
+        by[e["name"]][0] += 1
+        by[e["name"]][1] += e["dur"]
+    busy = sum(e["dur"] for e in ks)
+    span = max(e["ts"] + e["dur"] for e in ks) - min(e["ts"] for e in ks)
+    rows = sorted(by.items(), key=lambda kv: -kv[1][1])
+    return {"per": per, "kernels": len(ks) / per, "busy_us": busy / per, "span_us": span / per,
+            "busy_fraction": busy / span if span else None,
+            "top": [{"name": n[:160], "count": c / per, "us": d / per, "share": d / busy} for n, (c, d) in rows[:top]]}

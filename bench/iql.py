@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
-from _common import device_info, write_result
+from _common import device_info, kernel_summary, trace_call, write_result
 import jax.numpy as jnp
 
 from rewind_jax.rl import iql
@@ -46,6 +46,7 @@ def main():
     ap.add_argument("--variants", default="default",
                     help="comma list of base (per-leaf Adam, no unroll) | fused | unrollN | fused+unrollN; default = "
                          "IQLConfig's defaults")
+    ap.add_argument("--trace-dir", default=None, help="also profile 100 updates of each variant into this folder")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
     rows = [run_variant(args, v) for v in args.variants.split(",")]
@@ -95,6 +96,15 @@ def run_variant(args, variant: str) -> dict:
         "target_updates_per_s_h100": 2000, "quick": args.quick, "compute_dtype": args.dtype,
         "final_critic_loss": float(m["critic_loss"][-1]), "variant": variant,
     }
+    if args.trace_dir:
+        holder = {"s": state}
+
+        def hundred():
+            holder["s"], m_ = iql.update_n(holder["s"], jax.random.PRNGKey(99), data, 100)
+            return m_
+        jax.block_until_ready(hundred())
+        path = trace_call(hundred, os.path.join(args.trace_dir, variant))
+        result["profile"] = kernel_summary(path, per=100) if path else {"error": "no trace written"}
     print(variant, round(ups, 1), "updates/s", flush=True)
     return result
 

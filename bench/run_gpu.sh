@@ -2,7 +2,7 @@
 # Run the benchmarks on a GPU machine (the device tool), writing JSON + logs under $RES and packing them
 # into $OUT/results.tgz (the device tool returns at most 8 files).
 # Usage: bash bench/run_gpu.sh [names...]
-#   names: reward reward_f32 fixture metaworld encoders iql iqlgraph sac online protocol
+#   names: reward rvariants reward_f32 fixture metaworld encoders iql iqlgraph sac online protocol
 # Each benchmark has its own time limit so one slow piece cannot eat the others' time.
 set -u
 OUT=${OUT:-bench/out}
@@ -25,21 +25,22 @@ run() {
   local left=$((DEADLINE - SECONDS - 15)); [ "$left" -lt "$limit" ] && limit=$left
   [ "$limit" -lt 20 ] && { echo "=== $name skipped (deadline)"; return; }
   echo "=== $name"; timeout "$limit" "$@" > "$RES/$name.log" 2>&1; echo "rc=$? $((SECONDS - t0))s"
-  grep -E "updates/s|steps_per_s\"|img/s|error|Error" "$RES/$name.log" | tail -4 | cut -c1-200
+  grep -E "updates/s|steps/s|steps_per_s\"|img/s|error|Error" "$RES/$name.log" | tail -4 | cut -c1-200
 }
-pack() { tar -czf "$OUT/results.tgz" -C "$RES" . ; }
+pack() { find "$RES" -name '*.xplane.pb' -delete; tar -czf "$OUT/results.tgz" -C "$RES" . ; }
 trap pack EXIT
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
 want fixture && run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt"
 want reward && run reward_train ${REWARD_LIMIT:-110} python3 bench/reward_train.py --out "$RES/reward_train.json"
+want rvariants && run reward_variants ${RVARIANTS_LIMIT:-220} python3 bench/reward_variants.py --variants "${RVARIANTS:-base,nodrop,fusedopt,headmajor,elementwise,drop16}" --trace base --trace-dir "$RES/rtrace" --out "$RES/reward_variants.json"
 want reward_f32 && run reward_train_f32 110 python3 bench/reward_train.py --dtype float32 --out "$RES/reward_train_f32.json"
-want iql && run iql 130 python3 bench/iql.py --calls 3 --variants base,fused,unroll4,fused+unroll4 --out "$RES/iql.json"
+want iql && run iql ${IQL_LIMIT:-130} python3 bench/iql.py --calls 3 --variants ${IQL_VARIANTS:-base,fused,unroll4,fused+unroll4} --trace-dir "$RES/iqltrace" --out "$RES/iql.json"
 want sac && run sac_update 45 python3 bench/sac_update.py --no-fused --out "$RES/sac_update.json"
 want sac && run sac_update_fused 45 python3 bench/sac_update.py --out "$RES/sac_update_fused.json"
 want metaworld && run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json"
 want online && run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:-} --out "$RES/online.json"
-want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --out "$RES/iql_graphs.json"
-want encoders && run encoders 100 python3 bench/encoders.py --batches 1,32,256 --dtypes float32,bfloat16 --min-time 0.3 --out "$RES/encoders.json"
+want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json"
+want encoders && run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py --batches 1,32,256 --dtypes float32,bfloat16 --min-time 0.3 --out "$RES/encoders.json"
 want protocol && run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
 want protocol && { mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
   runs/paper-state/*/metrics.jsonl runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null;
