@@ -69,6 +69,9 @@ def main(argv=None):
     ap.add_argument("--min-time", type=float, default=1.0, help="seconds of timed calls per point")
     ap.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
     ap.add_argument("--torch-compile", action="store_true", help="also time torch.compile(model)")
+    ap.add_argument("--attention", default="xla,cudnn",
+                    help="JAX attention kernels timed for 16-bit dtypes (float32 always uses xla); "
+                         "cudnn is skipped off GPUs")
     a = ap.parse_args(argv)
     batches = [1, 2] if a.quick else [int(b) for b in a.batches.split(",")]
     min_time, min_iters = (0.0, 1) if a.quick else (a.min_time, 3)
@@ -115,10 +118,21 @@ def main(argv=None):
         ref0 = ref(_t.from_numpy(x0).permute(0, 3, 1, 2)).pooler_output.numpy()
     record["parity_max_abs_diff_f32_cpu_ref"] = float(np.abs(ours0 - ref0).max())
 
+    t_start = time.perf_counter()
+
+    def save():
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        with open(a.out, "w") as f:
+            json.dump(record, f, indent=2)
+
     for dtype in a.dtypes.split(","):
         jdt = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[dtype]
-        model = Dinov2(cfg, dtype=jdt)
-        fwd = jax.jit(model.apply)
+        attns = ["xla"] if dtype == "float32" else [
+            k for k in a.attention.split(",") if k != "cudnn" or dev.platform == "gpu"]
+        fwds = {k: jax.jit(Dinov2(cfg, dtype=jdt, attention=k).apply) for k in attns}
+        if len(fwds) > 1:  # the kernels must compute the same embeddings
+            e = {k: np.asarray(f(params, jnp.asarray(x0, jdt))) for k, f in fwds.items()}
+            record[f"parity_{dtype}_max_abs_diff_" + "_vs_".join(e)] = float(np.abs(e[attns[0]] - e[attns[1]]).max())
         tmodel = None
         if torch is not None:
             tmodel = ref.to(tdev).to({"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype])
@@ -128,12 +142,14 @@ def main(argv=None):
         for b in batches:
             x = jax.device_put(jnp.asarray(np.random.default_rng(b).uniform(-1, 1, (b, 224, 224, 3)), jdt))
             row = {"dtype": dtype, "batch": b}
-            try:
-                t = _timeit(lambda: fwd(params, x), jax.block_until_ready,
-                            min_time, min_iters)
-                _fill(row, "jax", t, b, record, dtype, a.f32_precision, dev.device_kind)
-            except Exception as e:  # e.g. out of memory at the largest batches
-                row["jax_error"] = repr(e)[:300]
+            for k, fwd in fwds.items():
+                name = "jax" if k == attns[0] else f"jax_{k}"
+                try:
+                    t = _timeit(lambda: fwd(params, x), jax.block_until_ready, min_time, min_iters)
+                    _fill(row, name, t, b, record, dtype, a.f32_precision, dev.device_kind)
+                except Exception as e:  # e.g. out of memory at the largest batches
+                    row[f"{name}_error"] = repr(e)[:300]
+            row["jax_attention"] = attns[0]
             if tmodel is not None:
                 tx = torch.from_numpy(np.array(x.astype(jnp.float32))).permute(0, 3, 1, 2).contiguous()
                 tx = tx.to(tdev).to(next(tmodel.parameters()).dtype)
@@ -146,16 +162,17 @@ def main(argv=None):
                         _fill(row, name, t, b, record, dtype, a.f32_precision, kind)
                     except Exception as e:
                         row[f"{name}_error"] = repr(e)[:300]
-            if "jax_images_per_s" in row and "torch_images_per_s" in row:
-                row["jax_over_torch"] = row["jax_images_per_s"] / row["torch_images_per_s"]
+            if "torch_images_per_s" in row:
+                for name in [n for n in row if n.endswith("_images_per_s") and n.startswith("jax")]:
+                    row[name.replace("_images_per_s", "_over_torch")] = row[name] / row["torch_images_per_s"]
+            row["elapsed_s"] = time.perf_counter() - t_start
             record["results"].append(row)
+            save()
             print(json.dumps(row), flush=True)
         if tmodel is not None:
             ref = tmodel.to(torch.float32).cpu()
 
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out, "w") as f:
-        json.dump(record, f, indent=2)
+    save()
     print(f"wrote {a.out}")
     return record
 

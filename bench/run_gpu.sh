@@ -31,7 +31,7 @@ pack() { find "$RES" -name '*.xplane.pb' -delete; tar -czf "$OUT/results.tgz" -C
 trap pack EXIT
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
 want fixture && run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt"
-want reward && run reward_train ${REWARD_LIMIT:-110} python3 bench/reward_train.py --out "$RES/reward_train.json"
+want reward && run reward_train ${REWARD_LIMIT:-110} python3 bench/reward_train.py ${REWARD_ARGS:-} --out "$RES/reward_train.json"
 want rvariants && run reward_variants ${RVARIANTS_LIMIT:-220} python3 bench/reward_variants.py --variants "${RVARIANTS:-base,nodrop,fusedopt,headmajor,elementwise,drop16}" --trace base --trace-dir "$RES/rtrace" --out "$RES/reward_variants.json"
 want reward_f32 && run reward_train_f32 110 python3 bench/reward_train.py --dtype float32 --out "$RES/reward_train_f32.json"
 want iql && run iql ${IQL_LIMIT:-130} python3 bench/iql.py --calls 3 --variants ${IQL_VARIANTS:-base,fused,unroll4,fused+unroll4} --trace-dir "$RES/iqltrace" --out "$RES/iql.json"
@@ -40,7 +40,7 @@ want sac && run sac_update_fused 45 python3 bench/sac_update.py --out "$RES/sac_
 want metaworld && run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json"
 want online && run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:-} --out "$RES/online.json"
 want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json"
-want encoders && run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py --batches 1,32,256 --dtypes float32,bfloat16 --min-time 0.3 --out "$RES/encoders.json"
+want encoders && run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json"
 want protocol && run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
 want protocol && { mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
   runs/paper-state/*/metrics.jsonl runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null;

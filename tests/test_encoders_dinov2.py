@@ -104,6 +104,18 @@ def test_frame_encoder_end_to_end(checkpoint):
     bf = load_frame_encoder("dinov2", str(d), "bfloat16", crop=56)
     e16 = np.asarray(bf(frames[:4]))
     assert e16.dtype == np.float32 and np.abs(e16 - ref[:4]).max() < 0.1 * np.abs(ref).max()
+    # 'auto' attention is cuDNN only for 16-bit compute on a GPU; these CPU runs take the einsum path
+    assert bf.metadata["attention"] == ("cudnn" if jax.default_backend() == "gpu" else "xla")
+    assert fe.metadata["attention"] == "xla"
+
+
+def test_attention_choice():
+    from rewind_jax.encoders.dinov2 import resolve_attention
+    assert resolve_attention("xla", jax.numpy.bfloat16) == "xla"
+    assert resolve_attention("cudnn", jax.numpy.float32) == "cudnn"
+    assert resolve_attention("auto", jax.numpy.float32) == "xla"
+    with pytest.raises(ValueError, match="attention is 'flash', expected 'auto', 'xla' or 'cudnn'"):
+        resolve_attention("flash", jax.numpy.float32)
 
 
 def test_preprocess():

@@ -133,12 +133,13 @@ class TextEncoder:
 def load_frame_encoder(kind: str, path_or_id: str | None = None, dtype="float32", *, batch_size: int = 64,
                        crop: int = 224, normalization: str = "release", pooling: str = "cls",
                        revision: str | None = None, state_dim: int = 39, width: int = 768, mode: str = "pad",
-                       seed: int = 0) -> FrameEncoder:
+                       seed: int = 0, attention: str = "auto") -> FrameEncoder:
     """Build the frame encoder named by ``kind``.
 
     kind "dinov2": weights from ``path_or_id`` (a checkpoint directory or Hub id; default
       facebook/dinov2-base), centre ``crop`` (no resize), ``normalization`` "release" ([-1, 1]) or
-      "imagenet", ``pooling`` "cls" or "patch_mean", compute ``dtype`` "float32" or "bfloat16".
+      "imagenet", ``pooling`` "cls" or "patch_mean", compute ``dtype`` "float32" or "bfloat16",
+      ``attention`` "auto" (cuDNN fused attention for bfloat16 on a GPU, else einsums), "xla" or "cudnn".
     kind "state": the raw-state pseudo-encoder (``state_dim`` -> ``width``, ``mode`` "pad" or "linear"
       with projection key ``jax.random.key(seed)``); path_or_id must be None.
     """
@@ -146,14 +147,16 @@ def load_frame_encoder(kind: str, path_or_id: str | None = None, dtype="float32"
     if kind == "dinov2":
         cfg, params, info = _dinov2.load_dinov2(path_or_id or DEFAULT_DINOV2, revision)
         pre = Preprocess(crop, normalization)
-        model = _dinov2.Dinov2(cfg, dtype=dt, pooling=pooling)
+        attention = _dinov2.resolve_attention(attention, dt)
+        model = _dinov2.Dinov2(cfg, dtype=dt, pooling=pooling, attention=attention)
         if pooling not in ("cls", "patch_mean"):
             raise ValueError(f"pooling is {pooling!r}, expected 'cls' or 'patch_mean'")
         name = cfg.arch_name + ("-patchmean" if pooling == "patch_mean" else "") \
             + ("" if normalization == "release" else f"-{normalization}") + ("" if crop == 224 else f"-crop{crop}")
         params = jax.device_put(params)
         meta = {"name": name, "kind": "dinov2", "dim": cfg.hidden_size, **info, "pooling": pooling,
-                "preprocessing": pre.describe(), "dtype": jnp.dtype(dt).name, "arch": cfg.arch_name,
+                "preprocessing": pre.describe(), "dtype": jnp.dtype(dt).name, "attention": attention,
+                "arch": cfg.arch_name,
                 "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}}
         apply = lambda x: model.apply(params, pre(x, dt))
         return FrameEncoder(name, cfg.hidden_size, meta, apply, "frames", None, batch_size)

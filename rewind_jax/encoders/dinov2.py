@@ -140,9 +140,20 @@ def resample_position_grid(pos: jnp.ndarray, grid: int, out_h: int, out_w: int, 
 
 
 # -- the network ----------------------------------------------------------------------------------
+def resolve_attention(attention: str, dtype) -> str:
+    """'auto' -> 'cudnn' (fused flash attention) for 16-bit compute on a GPU, else 'xla' (plain einsums)."""
+    if attention not in ("auto", "xla", "cudnn"):
+        raise ValueError(f"attention is {attention!r}, expected 'auto', 'xla' or 'cudnn'")
+    if attention == "auto":
+        half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+        return "cudnn" if half and jax.default_backend() == "gpu" else "xla"
+    return attention
+
+
 class _Attention(nn.Module):
     cfg: Dinov2Config
     dtype: Any
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x):
@@ -153,6 +164,9 @@ class _Attention(nn.Module):
         q = dense("query", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
         k = dense("key", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
         v = dense("value", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
+        if self.attention == "cudnn":  # cuDNN's fused attention (16-bit inputs, NVIDIA GPUs)
+            o = jax.nn.dot_product_attention(q, k, v, scale=hd ** -0.5, implementation="cudnn")
+            return dense("out")(o.reshape(b, n, d))
         s = jnp.einsum("bqhd,bkhd->bhqk", q, k) * (hd ** -0.5)
         p = jax.nn.softmax(s.astype(jnp.float32), axis=-1).astype(self.dtype)  # softmax in fp32 for bf16
         o = jnp.einsum("bhqk,bkhd->bqhd", p, v).reshape(b, n, d)
@@ -162,13 +176,14 @@ class _Attention(nn.Module):
 class _Block(nn.Module):
     cfg: Dinov2Config
     dtype: Any
+    attention: str = "xla"
 
     @nn.compact
     def __call__(self, x):
         c = self.cfg
         ln = lambda name: nn.LayerNorm(epsilon=c.layer_norm_eps, dtype=self.dtype, name=name)
         ls = lambda name: self.param(name, nn.initializers.ones, (c.hidden_size,), jnp.float32)
-        h = _Attention(c, self.dtype, name="attention")(ln("norm1")(x))
+        h = _Attention(c, self.dtype, self.attention, name="attention")(ln("norm1")(x))
         x = x + h * ls("layer_scale1").astype(self.dtype)
         h = nn.Dense(c.mlp_dim, dtype=self.dtype, name="fc1")(ln("norm2")(x))
         h = nn.Dense(c.hidden_size, dtype=self.dtype, name="fc2")(nn.gelu(h, approximate=False))
@@ -181,11 +196,14 @@ class Dinov2(nn.Module):
     H and W need not be multiples of the patch size (the remainder is dropped, as a stride-p conv does).
     pooling: "cls" (final-norm CLS token) or "patch_mean" (mean of final-norm patch tokens).
     ``tokens=True`` returns the whole final-norm sequence (B, 1 + registers + patches, hidden) instead.
+    attention: "xla" (einsums, softmax in float32), "cudnn" (jax.nn.dot_product_attention's cuDNN kernel,
+    16-bit dtypes on NVIDIA GPUs only) or "auto" (cudnn for bfloat16/float16 on a GPU, else xla).
     """
 
     cfg: Dinov2Config = Dinov2Config()
     dtype: Any = jnp.float32
     pooling: str = "cls"
+    attention: str = "auto"
 
     @nn.compact
     def __call__(self, pixels: jnp.ndarray, tokens: bool = False) -> jnp.ndarray:
@@ -210,8 +228,9 @@ class Dinov2(nn.Module):
                              jnp.float32)
             parts.append(jnp.broadcast_to(reg.astype(self.dtype), (b, c.num_register_tokens, c.hidden_size)))
         x = jnp.concatenate(parts + [x], axis=1)
+        attention = resolve_attention(self.attention, self.dtype)
         for i in range(c.num_layers):
-            x = _Block(c, self.dtype, name=f"layer_{i}")(x)
+            x = _Block(c, self.dtype, attention, name=f"layer_{i}")(x)
         x = nn.LayerNorm(epsilon=c.layer_norm_eps, dtype=self.dtype, name="layernorm")(x)
         if tokens:
             return x.astype(jnp.float32)
