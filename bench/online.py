@@ -93,6 +93,7 @@ def main(argv=None) -> dict:
     from rewind_jax.rl.online import OnlineConfig, train_online
     from rewind_jax.rl.sac import SACConfig
 
+    t_setup = time.perf_counter()
     n_envs = a.num_envs or (2 if a.quick else 16)
     # episodes last 128 steps (no success with an untrained policy): updates start once the first end
     steps = a.steps or (384 * n_envs if a.quick else 640 * n_envs)
@@ -112,6 +113,9 @@ def main(argv=None) -> dict:
     sac_cfg = SACConfig(hidden_dims=hidden, batch_size=64 if a.quick else 256, fused_optimizer=a.fused)
     env_cfg = MetaWorldConfig()
     results = {}
+    t_start = time.perf_counter()
+    print(f"[online bench] setup done in {t_start - t_setup:.0f}s; warm-up {132 * n_envs} env steps, then {steps}",
+          file=sys.stderr, flush=True)
     for phase, total in (("warmup", 132 * n_envs), ("measure", steps)):  # warm-up compiles every piece
         cfg = OnlineConfig(task="reach-wall", env_steps=total, warm_start_steps=0, num_envs=n_envs,
                            num_workers=a.num_workers, eval_episodes=0, log_every=total, ckpt_every=10 * total,
@@ -122,6 +126,8 @@ def main(argv=None) -> dict:
         s = train_online(None, r_dir, o_dir, sac_cfg, cfg, os.path.join(tmp, phase), progress=False,
                          env_config=env_cfg)
         results[phase] = (time.perf_counter() - t0, s)
+        print(f"[online bench] {phase}: {total} env steps in {results[phase][0]:.0f}s "
+              f"({s['env_step'] / max(s['seconds'], 1e-9):.1f} env steps/s in the loop)", file=sys.stderr, flush=True)
     wall, s = results["measure"]
     timing = s["timing"]
     loop_s = s["seconds"]

@@ -38,7 +38,7 @@ want iql && run iql ${IQL_LIMIT:-130} python3 bench/iql.py --calls 3 --variants 
 want sac && run sac_update 45 python3 bench/sac_update.py --no-fused --out "$RES/sac_update.json"
 want sac && run sac_update_fused 45 python3 bench/sac_update.py --out "$RES/sac_update_fused.json"
 want metaworld && run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json"
-want online && run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:-} --out "$RES/online.json"
+want online && run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:---dtype bfloat16 --steps 4096} --out "$RES/online.json"
 want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json"
 want encoders && run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json"
 want protocol && run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
