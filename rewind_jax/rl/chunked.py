@@ -383,13 +383,8 @@ def critic_target(state: ChunkedSACState, key: jax.Array, batch: dict) -> tuple[
 def _critic_step(state: ChunkedSACState, key: jax.Array, batch: dict) -> tuple[ChunkedSACState, dict]:
     target, kl_next = critic_target(state, key, batch)
 
-    def loss_fn(params):
-        q = state.critic.apply_fn({"params": params}, batch["obs"], batch["actions"])
-        return ((q - target[None]) ** 2).mean(), q
-
-    (loss, q), g = jax.value_and_grad(loss_fn, has_aux=True)(state.critic.params)
-    critic = state.critic.apply_gradients(grads=g)
-    new_target = optax.incremental_update(critic.params, state.target_critic_params, state.config.tau)
+    critic, new_target, loss, q = nets.td_regression(state.critic, state.target_critic_params, batch["obs"],
+                                                     batch["actions"], target, state.config.tau)
     metrics = {"critic_loss": loss, "q_mean": q.mean(), "target_kl": kl_next.mean()}
     return state.replace(critic=critic, target_critic_params=new_target), metrics
 

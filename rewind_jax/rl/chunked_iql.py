@@ -29,7 +29,6 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax.training.train_state import TrainState
 
 from rewind_jax.rl import chunked
@@ -162,13 +161,8 @@ def _update(state: ChunkedIQLState, key: jax.Array, batch: dict) -> tuple[Chunke
     actor = state.actor.apply_gradients(grads=g)
     td_target = batch["rewards"] + h.gamma * (1.0 - batch["dones"]) * next_v
 
-    def critic_loss_fn(params):
-        q = state.critic.apply_fn({"params": params}, obs, actions)
-        return ((q - td_target[None]) ** 2).mean(axis=1).sum(), q
-
-    (critic_loss, q), g = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic.params)
-    critic = state.critic.apply_gradients(grads=g)
-    target = optax.incremental_update(critic.params, state.target_critic_params, h.tau)
+    critic, target, critic_loss, q = nets.td_regression(state.critic, state.target_critic_params, obs, actions,
+                                                        td_target, h.tau, reduce="sum_members")
     metrics = {"value_loss": value_loss, "actor_loss": actor_loss, "critic_loss": critic_loss / cfg.num_critics,
                "q_mean": q.mean(), "v_mean": v.mean(), "adv_mean": adv.mean(), "awr_weight_mean": weights.mean(),
                "log_prob_mean": log_prob.mean() / cfg.chunk_len}

@@ -23,7 +23,6 @@ from typing import Any, Sequence
 import flax.struct
 import jax
 import jax.numpy as jnp
-import optax
 from flax.training.train_state import TrainState
 from jax.sharding import Mesh
 
@@ -193,15 +192,10 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
     discount = batch["discounts"] if "discounts" in batch else cfg.gamma
     td_target = batch["rewards"] + discount * (1.0 - batch["dones"]) * next_v
 
-    def critic_loss_fn(params):
-        q = state.critic.apply_fn({"params": params}, obs, actions, True, rngs={"dropout": k_critic})
-        # sum over members of each member's batch-mean squared TD error (as in the reference)
-        return ((q - td_target[None]) ** 2).mean(axis=1).sum(), q
-
-    (critic_loss, q), g = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic.params)
-    critic = state.critic.apply_gradients(grads=g)
-
-    target = optax.incremental_update(critic.params, state.target_critic_params, cfg.tau)
+    # sum over members of each member's batch-mean squared TD error (as in the reference)
+    critic, target, critic_loss, q = nets.td_regression(state.critic, state.target_critic_params, obs, actions,
+                                                        td_target, cfg.tau, reduce="sum_members",
+                                                        rngs={"dropout": k_critic})
     metrics = {
         "value_loss": value_loss,
         "actor_loss": actor_loss,

@@ -239,6 +239,26 @@ def cached_adam(lr: float, cosine_decay_steps: int | None = None, fused: bool = 
     return optax.flatten(tx) if fused else tx
 
 
+def td_regression(critic: TrainState, target_params, obs, actions, td_target, tau: float, *,
+                  reduce: str = "mean", rngs=None):
+    """One gradient step of a critic ensemble towards ``td_target`` (B,), then the Polyak target update.
+
+    ``reduce`` "mean": mean squared error over members and rows (SAC); "sum_members": the sum over members of
+    each member's batch mean (IQL, as in its reference). ``rngs``: passed to the critic (dropout), which is
+    then called in training mode. Returns (critic, new target params, loss, q (members, B)).
+    """
+    extra = (True,) if rngs is not None else ()
+
+    def loss_fn(params):
+        q = critic.apply_fn({"params": params}, obs, actions, *extra, **({"rngs": rngs} if rngs else {}))
+        se = (q - td_target[None]) ** 2
+        return (se.mean(axis=1).sum() if reduce == "sum_members" else se.mean()), q
+
+    (loss, q), g = jax.value_and_grad(loss_fn, has_aux=True)(critic.params)
+    critic = critic.apply_gradients(grads=g)
+    return critic, optax.incremental_update(critic.params, target_params, tau), loss, q
+
+
 def new_train_state(apply_fn, params, tx) -> TrainState:
     """TrainState whose step is an int32 array from the start (a Python int would compile twice)."""
     return TrainState(step=jnp.zeros((), jnp.int32), apply_fn=apply_fn, params=params, tx=tx,

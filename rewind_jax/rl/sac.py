@@ -17,7 +17,6 @@ from typing import Any, Sequence
 import flax.struct
 import jax
 import jax.numpy as jnp
-import optax
 from flax.training.train_state import TrainState
 
 from rewind_jax.rl import networks as nets
@@ -169,13 +168,8 @@ def _critic_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState
     discount = batch["discounts"] if "discounts" in batch else cfg.gamma  # gamma^h for h-step action chunks
     target = jax.lax.stop_gradient(batch["rewards"] + discount * (1.0 - batch["dones"]) * next_q)
 
-    def loss_fn(params):
-        q = state.critic.apply_fn({"params": params}, batch["obs"], batch["actions"])
-        return ((q - target[None]) ** 2).mean(), q
-
-    (loss, q), g = jax.value_and_grad(loss_fn, has_aux=True)(state.critic.params)
-    critic = state.critic.apply_gradients(grads=g)
-    new_target = optax.incremental_update(critic.params, state.target_critic_params, cfg.tau)
+    critic, new_target, loss, q = nets.td_regression(state.critic, state.target_critic_params, batch["obs"],
+                                                     batch["actions"], target, cfg.tau)
     return state.replace(critic=critic, target_critic_params=new_target), {"critic_loss": loss, "q_mean": q.mean()}
 
 
