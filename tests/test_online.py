@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tree_utils import leaves_close
+
 from rewind_jax.checkpoint import RunCheckpoints, config_to_json
 from rewind_jax.envs.metaworld import MetaWorldConfig
 from rewind_jax.eval.curves import collect_online_evals
@@ -68,11 +70,6 @@ def runs(tmp_path_factory):
     summary = online.train_online("reach", r_dir, o_dir, SCFG, CFG, full, progress=False, env_config=ENV)
     return {"root": root, "r": r_dir, "o": o_dir, "full": full, "summary": summary}
 
-
-def _leaves_close(a, b, atol=1e-5):
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert len(la) == len(lb)
-    return all(np.allclose(np.asarray(x), np.asarray(y), atol=atol) for x, y in zip(la, lb))
 
 
 def test_end_to_end_reach_smoke(runs):
@@ -138,8 +135,8 @@ def test_warm_start_acts_with_pretrained_actor_and_does_not_update(runs):
     state, _ = online.load_online_state(out)
     pre, _, _ = load_offline_checkpoint(runs["o"])
     assert int(state["sac"].step) == 0
-    assert _leaves_close(state["sac"].actor.params, pre.actor.params, atol=0)
-    assert _leaves_close(state["sac"].critic.params, pre.critic.params, atol=0)
+    assert leaves_close(state["sac"].actor.params, pre.actor.params, atol=0)
+    assert leaves_close(state["sac"].critic.params, pre.critic.params, atol=0)
     buf = state["replay"]
     assert int(buf.size) == H  # one finished episode (the second is in progress)
     keys = online.run_keys(cfg.seed)
@@ -176,9 +173,9 @@ def test_resume_after_stop_matches_uninterrupted(runs):
     assert done["env_step"] == 144 and done["updates"] == runs["summary"]["updates"]
     a, _ = online.load_online_state(runs["full"])
     b, _ = online.load_online_state(out)
-    assert _leaves_close(a["replay"], b["replay"], atol=1e-5)
-    assert _leaves_close(a["sac"].actor.params, b["sac"].actor.params, atol=1e-4)
-    assert _leaves_close(a["sac"].critic.params, b["sac"].critic.params, atol=1e-4)
+    assert leaves_close(a["replay"], b["replay"], atol=1e-5)
+    assert leaves_close(a["sac"].actor.params, b["sac"].actor.params, atol=1e-4)
+    assert leaves_close(a["sac"].critic.params, b["sac"].critic.params, atol=1e-4)
     ea, eb = collect_online_evals([runs["full"]]), collect_online_evals([out])
     assert [s for s, _ in ea[("reach", 0)]] == [s for s, _ in eb[("reach", 0)]]
     ra = [json.loads(l) for l in open(os.path.join(runs["full"], "metrics.jsonl")) if "eval/env_return" in l]

@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from tree_utils import leaves_close
+
 from rewind_jax.checkpoint import RunCheckpoints, config_to_json
 from rewind_jax.envs.metaworld import MetaWorldConfig
 from rewind_jax.reward.labeling import save_transitions
@@ -78,11 +80,6 @@ def runs(tmp_path_factory):
     summary = online.train_online("reach", r_dir, o_dir, SCFG, CFG, full, progress=False, env_config=ENV)
     return {"root": root, "r": r_dir, "o": o_dir, "o1": o1_dir, "full": full, "summary": summary}
 
-
-def _leaves_close(a, b, atol=1e-5):
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert len(la) == len(lb)
-    return all(np.allclose(np.asarray(x), np.asarray(y), atol=atol) for x, y in zip(la, lb))
 
 
 def test_chunked_run_fills_replay_with_chunk_rows(runs):
@@ -173,10 +170,10 @@ def test_chunked_resume_after_stop_matches_uninterrupted(runs):
     assert done["env_step"] == 96 and done["updates"] == runs["summary"]["updates"]
     a, _ = online.load_online_state(runs["full"])
     b, _ = online.load_online_state(out)
-    assert _leaves_close(a["replay"], b["replay"], atol=1e-5)
-    assert _leaves_close(a["chunk"], b["chunk"], atol=1e-5)  # the open-loop plans in progress
-    assert _leaves_close(a["sac"].actor.params, b["sac"].actor.params, atol=1e-4)
-    assert _leaves_close(a["sac"].critic.params, b["sac"].critic.params, atol=1e-4)
+    assert leaves_close(a["replay"], b["replay"], atol=1e-5)
+    assert leaves_close(a["chunk"], b["chunk"], atol=1e-5)  # the open-loop plans in progress
+    assert leaves_close(a["sac"].actor.params, b["sac"].actor.params, atol=1e-4)
+    assert leaves_close(a["sac"].critic.params, b["sac"].critic.params, atol=1e-4)
     ra = [json.loads(l) for l in open(os.path.join(runs["full"], "metrics.jsonl")) if "eval/env_return" in l]
     rb_ = [json.loads(l) for l in open(os.path.join(out, "metrics.jsonl")) if "eval/env_return" in l]
     np.testing.assert_allclose([r["eval/env_return"] for r in ra], [r["eval/env_return"] for r in rb_], rtol=1e-4)
