@@ -69,13 +69,42 @@ def read_config(run_dir: str) -> dict:
         raise CheckpointError(f"{path}: not valid JSON ({e})") from e
 
 
-def diff_configs(a: dict, b: dict, prefix: str = "") -> list[str]:
-    """Dotted field names whose values differ between two config dicts."""
+# Config fields added after run folders were already being written, with the behaviour a folder saved
+# before the field existed has. When a saved config.json lacks one of these fields it reads as this value,
+# so an older folder resumes under the new code whenever the new run asks for the same behaviour (and the
+# message names the flag to pass when it does not). Add a field here when adding it to a config.
+LEGACY_VALUES: dict[str, Any] = {
+    "compute_dtype": "float32",  # IQL / SAC
+    "fused_optimizer": False,  # IQL / SAC: per-leaf Adam before
+    "scan_unroll": 1,  # IQL
+    "instruction_store": None,  # online
+    "action_chunk": 1,  # online, labelling
+    "chunk_execution": "open_loop",
+    "chunk_ensemble_m": 0.01,
+    "batch_mix": "uniform",
+    "batch_mix_fractions": [0.5, 0.25, 0.25],
+    "loss_weighting": "mean",  # reward
+    "dropout_rng": "threefry",  # reward: threefry masks before
+}
+
+_MISSING = "<missing>"
+
+
+def diff_configs(a: dict, b: dict, prefix: str = "", legacy: dict | None = None) -> list[str]:
+    """Dotted field names whose values differ between two config dicts (``a`` the saved one).
+
+    A field missing from ``a`` whose name is in ``legacy`` (default LEGACY_VALUES) reads as its legacy
+    value there."""
+    legacy = LEGACY_VALUES if legacy is None else legacy
     out = []
     for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k, "<missing>"), b.get(k, "<missing>")
+        va, vb = a.get(k, _MISSING), b.get(k, _MISSING)
+        if va is _MISSING and k in legacy and not isinstance(vb, dict):
+            if legacy[k] != vb:
+                out.append(f"{prefix}{k}: {legacy[k]!r} (saved before the field existed) != {vb!r}")
+            continue
         if isinstance(va, dict) and isinstance(vb, dict):
-            out += diff_configs(va, vb, f"{prefix}{k}.")
+            out += diff_configs(va, vb, f"{prefix}{k}.", legacy)
         elif va != vb:
             out.append(f"{prefix}{k}: {va!r} != {vb!r}")
     return out

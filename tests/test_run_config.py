@@ -1,0 +1,61 @@
+"""Resuming run folders whose config.json predates a config field (checkpoint.LEGACY_VALUES)."""
+
+import dataclasses
+import json
+import os
+
+import pytest
+
+from rewind_jax.checkpoint import LEGACY_VALUES, CheckpointError, RunCheckpoints, config_to_json, diff_configs
+from rewind_jax.reward.trainer import RewardTrainConfig
+from rewind_jax.rl.iql import IQLConfig
+from rewind_jax.rl.online import OnlineConfig
+from rewind_jax.rl.sac import SACConfig
+
+
+def _old_folder(tmp_path, config: dict, drop: dict[str, list[str]]) -> str:
+    """A run folder whose config.json lacks the fields in ``drop`` ({section: [field, ...]})."""
+    run = str(tmp_path / "run")
+    RunCheckpoints(run, config).close()
+    path = os.path.join(run, "config.json")
+    with open(path) as f:
+        saved = json.load(f)
+    for section, fields in drop.items():
+        for k in fields:
+            del saved[section][k]
+    with open(path, "w") as f:
+        json.dump(saved, f)
+    return run
+
+
+def test_folder_from_before_a_field_resumes_with_the_old_behaviour(tmp_path):
+    old_cfg = {"iql": config_to_json(IQLConfig(fused_optimizer=False, scan_unroll=1)), "resume": False}
+    run = _old_folder(tmp_path, old_cfg, {"iql": ["fused_optimizer", "scan_unroll"]})
+    # the new code's defaults ask for fused Adam: refused, naming the field, the old value and the new one
+    with pytest.raises(CheckpointError) as e:
+        RunCheckpoints(run, {"iql": config_to_json(IQLConfig()), "resume": True}, ignore_on_resume=("resume",))
+    msg = str(e.value)
+    assert "iql.fused_optimizer: False (saved before the field existed) != True" in msg
+    assert "iql.scan_unroll: 1 (saved before the field existed) != 4" in msg
+    # asking for the old behaviour resumes, and the folder's config.json now names the fields
+    RunCheckpoints(run, old_cfg | {"resume": True}, ignore_on_resume=("resume",)).close()
+    with open(os.path.join(run, "config.json")) as f:
+        saved = json.load(f)
+    assert saved["iql"]["fused_optimizer"] is False and saved["iql"]["scan_unroll"] == 1
+
+
+def test_unknown_missing_field_is_still_a_difference():
+    assert diff_configs({"a": {"x": 1}}, {"a": {"x": 1, "brand_new": 0}}) == ["a.brand_new: '<missing>' != 0"]
+    assert diff_configs({"a": {"x": 1}}, {"a": {"x": 1, "fused_optimizer": False}}) == []
+    assert diff_configs({"a": {"x": 1, "fused_optimizer": True}}, {"a": {"x": 1, "fused_optimizer": False}}) == [
+        "a.fused_optimizer: True != False"]
+
+
+@pytest.mark.parametrize("cls", [IQLConfig, SACConfig, OnlineConfig, RewardTrainConfig])
+def test_legacy_values_are_valid_settings(cls):
+    # every legacy value of a field a config has must be accepted by that config (so the hint is runnable)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in LEGACY_VALUES.items() if k in names}
+    assert kw, f"{cls.__name__} has no legacy fields"
+    cfg = cls(**({"task": "reach"} if cls is OnlineConfig else {}), **kw)
+    assert all(getattr(cfg, k) == v for k, v in kw.items())
