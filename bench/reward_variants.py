@@ -12,6 +12,7 @@ Variants (join with '+'):
   cudnn_nodrop  jax.nn.dot_product_attention(implementation='cudnn'), no attention dropout (a bound)
   drop16        dropout masks from 16-bit random bits instead of 32-bit uniforms
   fusedopt      the optimizer over one flat vector (optax.flatten) instead of per leaf
+  hashdrop      RewardTrainConfig(dropout_rng='hash'): counter-hash dropout masks, nothing materialised
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ class _Dropout16(nn.Module):
 @contextlib.contextmanager
 def patched(variant: str):
     parts = set(variant.split("+")) - {"base"}
-    unknown = parts - {"nodrop", "attn_nodrop", "headmajor", "elementwise", "cudnn_nodrop", "drop16", "fusedopt"}
+    unknown = parts - {"nodrop", "attn_nodrop", "headmajor", "elementwise", "cudnn_nodrop", "drop16", "fusedopt", "hashdrop"}
     if unknown:
         raise SystemExit(f"--variants: unknown {sorted(unknown)} in {variant!r}")
     no_drop = "attn_nodrop" in parts
@@ -156,7 +157,8 @@ def patched(variant: str):
 def run_variant(variant, args, target, trace_dir):
     model = RewardModelConfig(dropout=0.0 if "nodrop" in variant.split("+") else 0.1)
     sampler = ClipSamplerConfig(batch_size=args.batch)
-    train_cfg = trainer_mod.RewardTrainConfig(steps=100_000, compute_dtype=args.dtype, steps_per_call=args.spc)
+    train_cfg = trainer_mod.RewardTrainConfig(steps=100_000, compute_dtype=args.dtype, steps_per_call=args.spc,
+                                              dropout_rng="hash" if "hashdrop" in variant.split("+") else "rbg")
     with patched(variant):
         tr = trainer_mod.RewardTrainer(model, sampler, train_cfg, target, None)
         # Parameters from the patched modules (init_params is cached per config, so not reused here).

@@ -129,8 +129,8 @@ m = RewardModelConfig(frame_dim=16, text_dim=8, d_model=32, num_heads=2, num_lay
 store = synthetic_store(frame_dim=16, text_dim=8, num_tasks=4, demos_per_task=3, min_length=8, max_length=24)
 out = {}
 for n in (1, 4):
-    # threefry dropout masks do not depend on the sharding (rbg ones may)
-    t = RewardTrainer(m, ClipSamplerConfig(batch_size=32), RewardTrainConfig(steps=6, dropout_rng="threefry"), store,
+    # threefry and hash dropout masks do not depend on the sharding (rbg ones may)
+    t = RewardTrainer(m, ClipSamplerConfig(batch_size=32), RewardTrainConfig(steps=6, dropout_rng=sys.argv[1]), store,
                       mesh=parallel.make_mesh(n))
     s, met = t.train(t.init_state(), 6)
     out[n] = ([np.asarray(x).ravel().tolist() for x in jax.tree_util.tree_leaves(s.params)], met,
@@ -139,10 +139,11 @@ json.dump(out, sys.stdout)
 """
 
 
-def test_four_devices_match_one():
+@pytest.mark.parametrize("dropout_rng", ["threefry", "hash"])
+def test_four_devices_match_one(dropout_rng):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
-    r = subprocess.run([sys.executable, "-c", _MULTI], capture_output=True, text=True, env=env, cwd=ROOT,
-                       timeout=600)
+    r = subprocess.run([sys.executable, "-c", _MULTI, dropout_rng], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout)
     one, four = out["1"], out["4"]

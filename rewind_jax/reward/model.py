@@ -47,6 +47,48 @@ class RewardModelConfig:
     """LayerNorm epsilon (PyTorch default)."""
 
 
+def _lowbias32(x: jax.Array) -> jax.Array:
+    """A 32-bit integer mixing bijection (C. Wellons' "lowbias32"): neighbouring inputs, unrelated outputs."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def hash_keep_mask(seeds: jax.Array, shape: tuple[int, ...], rate: float) -> jax.Array:
+    """Dropout keep mask (bool, ``shape``) from two uint32 ``seeds``: element i is kept when
+    h(i) = lowbias32(lowbias32(i ^ s0) + s1) >= round(rate * 2^32). Computed from the element's index alone,
+    so XLA fuses it into the consumer (no random array is materialised) and the mask does not depend on
+    how the array is sharded. Requires fewer than 2^32 elements."""
+    n = 1
+    for d in shape:
+        n *= d
+    if n >= 2 ** 32:
+        raise ValueError(f"hash dropout: {n} elements in {shape}, expected < 2^32")
+    idx = jnp.zeros(shape, jnp.uint32)
+    stride = 1
+    for ax in range(len(shape) - 1, -1, -1):  # flat row-major index without a 64-bit iota
+        idx = idx + jax.lax.broadcasted_iota(jnp.uint32, shape, ax) * jnp.uint32(stride)
+        stride *= shape[ax]
+    h = _lowbias32(_lowbias32(idx ^ seeds[0]) + seeds[1])
+    return h >= jnp.uint32(min(round(rate * 2 ** 32), 2 ** 32 - 1))
+
+
+def _dropout(module: nn.Module, layer: nn.Module, x, rate: float, deterministic: bool, impl: str):
+    """Dropout at one site: ``layer`` (an nn.Dropout of ``module``) for impl 'jax' (masks from the dropout
+    key's PRNG), or counter-hash masks seeded by one draw from the module's dropout stream for 'hash'."""
+    if impl == "jax":
+        return layer(x, deterministic=deterministic)
+    if impl != "hash":
+        raise ValueError(f"dropout impl is {impl!r}, expected 'jax' or 'hash'")
+    if deterministic or rate == 0.0:
+        return x
+    seeds = jax.random.bits(module.make_rng("dropout"), (2,), jnp.uint32)
+    keep = hash_keep_mask(seeds, x.shape, rate)
+    return jnp.where(keep, x / jnp.asarray(1.0 - rate, x.dtype), jnp.zeros((), x.dtype))
+
+
 class _SelfAttention(nn.Module):
     """PyTorch-style multi-head self-attention (fused in-projection, dropout on the weights)."""
 
@@ -54,6 +96,7 @@ class _SelfAttention(nn.Module):
     num_heads: int
     dropout: float
     dtype: jnp.dtype = jnp.float32
+    dropout_impl: str = "jax"
 
     @nn.compact
     def __call__(self, x, mask, deterministic: bool):
@@ -65,7 +108,7 @@ class _SelfAttention(nn.Module):
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / jnp.sqrt(hd).astype(self.dtype)
         logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
         w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(self.dtype)
-        w = nn.Dropout(self.dropout)(w, deterministic=deterministic)
+        w = _dropout(self, nn.Dropout(self.dropout), w, self.dropout, deterministic, self.dropout_impl)
         out = jnp.einsum("bhqk,bkhd->bqhd", w, v).reshape(b, n, self.d_model)
         return nn.Dense(self.d_model, dtype=self.dtype, name="out_proj")(out)
 
@@ -75,12 +118,15 @@ class _EncoderLayer(nn.Module):
 
     cfg: RewardModelConfig
     dtype: jnp.dtype = jnp.float32
+    dropout_impl: str = "jax"
 
     @nn.compact
     def __call__(self, x, mask, deterministic: bool):
         c = self.cfg
-        drop = functools.partial(nn.Dropout(c.dropout), deterministic=deterministic)
-        a = _SelfAttention(c.d_model, c.num_heads, c.dropout, self.dtype, name="self_attn")(x, mask, deterministic)
+        layer = nn.Dropout(c.dropout)
+        drop = lambda y: _dropout(self, layer, y, c.dropout, deterministic, self.dropout_impl)  # noqa: E731
+        a = _SelfAttention(c.d_model, c.num_heads, c.dropout, self.dtype, self.dropout_impl,
+                           name="self_attn")(x, mask, deterministic)
         x = nn.LayerNorm(epsilon=c.ln_eps, dtype=self.dtype, name="norm1")(x + drop(a))
         h = nn.Dense(c.ff_dim, dtype=self.dtype, name="linear1")(x)
         h = nn.Dense(c.d_model, dtype=self.dtype, name="linear2")(drop(nn.relu(h)))
@@ -91,10 +137,13 @@ class ReWiNDTransformer(nn.Module):
     """frames (B, F, frame_dim), text (B, text_dim) -> progress (B, F) in (0, 1).
 
     ``dtype`` is the computation dtype (bfloat16 for fast matmuls); parameters stay float32.
+    ``dropout_impl``: 'jax' (flax Dropout: masks from the dropout key's PRNG) or 'hash' (counter-hash masks,
+    see hash_keep_mask); it changes which masks are drawn, not the model.
     """
 
     cfg: RewardModelConfig
     dtype: jnp.dtype = jnp.float32
+    dropout_impl: str = "jax"
 
     @nn.compact
     def __call__(self, frames, text, deterministic: bool = True):
@@ -114,11 +163,11 @@ class ReWiNDTransformer(nn.Module):
         n = f + 1
         mask = jnp.tril(jnp.ones((n, n), bool))[None, None]  # token k sees 0..k
         for i in range(c.num_layers):
-            x = _EncoderLayer(c, self.dtype, name=f"layer_{i}")(x, mask, deterministic)
+            x = _EncoderLayer(c, self.dtype, self.dropout_impl, name=f"layer_{i}")(x, mask, deterministic)
         h = nn.Dense(c.head_dim, dtype=self.dtype, name="head_0")(x[:, 1:])
         h = nn.LayerNorm(epsilon=c.ln_eps, dtype=self.dtype, name="head_1")(h)
         h = nn.gelu(h, approximate=False)
-        h = nn.Dropout(c.dropout)(h, deterministic=deterministic)
+        h = _dropout(self, nn.Dropout(c.dropout), h, c.dropout, deterministic, self.dropout_impl)
         out = nn.Dense(1, dtype=self.dtype, name="head_4")(h)[..., 0]
         return jax.nn.sigmoid(out.astype(jnp.float32))
 

@@ -59,9 +59,11 @@ class RewardTrainConfig:
     loss_weighting: Literal["mean", "release"] = "mean"
     """'mean': plain mean MSE over frames 1..15 of all rows; 'release': the release's four-group weighting
     (rewind_jax/reward/loss.py)."""
-    dropout_rng: Literal["rbg", "threefry"] = "rbg"
-    """PRNG behind the dropout masks: 'rbg' is much cheaper on GPUs (the masks are ~0.5G random values
-    per paper-size step); 'threefry' gives masks that are identical under any sharding of the batch."""
+    dropout_rng: Literal["rbg", "threefry", "hash"] = "rbg"
+    """Where the dropout masks come from: 'rbg' (the JAX rbg PRNG; cheaper on GPUs than threefry, and the
+    masks are ~0.5G random values per paper-size step), 'threefry' (masks identical under any sharding of
+    the batch), or 'hash' (each element's mask from a counter hash of its index and two rbg-drawn seeds per
+    dropout site, reward.model.hash_keep_mask: nothing random is materialised, also sharding-independent)."""
     seed: int = 0
     """PRNG seed of initialisation and sampling."""
 
@@ -108,7 +110,8 @@ class _Setup:
 
     @property
     def model(self):
-        return ReWiNDTransformer(self.model_cfg, dtype=jnp.dtype(self.dtype_name))
+        impl = "hash" if self.train_cfg.dropout_rng == "hash" else "jax"
+        return ReWiNDTransformer(self.model_cfg, dtype=jnp.dtype(self.dtype_name), dropout_impl=impl)
 
 
 def _shard_batch(setup: _Setup, batch):
@@ -140,7 +143,7 @@ def _update(setup: _Setup, state: RewardTrainState, batch, rng, k_drop):
 
 
 def _dropout_key(setup: _Setup, key):
-    if setup.train_cfg.dropout_rng == "rbg":
+    if setup.train_cfg.dropout_rng in ("rbg", "hash"):
         return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
     return key
 
