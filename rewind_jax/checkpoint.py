@@ -110,6 +110,23 @@ def diff_configs(a: dict, b: dict, prefix: str = "", legacy: dict | None = None)
     return out
 
 
+def config_from_json(cls, saved: dict, where: str):
+    """``cls(**saved)`` for a config section read from a run folder's config.json. Fields the saved dict
+    lacks take their LEGACY_VALUES (the behaviour the folder was made with) when listed there, else the
+    current default; fields ``cls`` does not have are refused with a message naming them."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(saved) - set(names))
+    if unknown:
+        raise CheckpointError(f"{where}: {unknown} are not fields of {cls.__name__} "
+                              f"(written by another version of rewind-jax?)")
+    kw = dict(saved)
+    for name in names:
+        if name not in kw and name in LEGACY_VALUES:
+            v = LEGACY_VALUES[name]
+            kw[name] = tuple(v) if isinstance(v, list) else v
+    return cls(**kw)
+
+
 class RunCheckpoints:
     """The 'last' and 'best' orbax checkpoints of one run folder.
 

@@ -433,12 +433,12 @@ def offline_dataset(cfg, reward_ckpt: str) -> dict:
 
 def load_offline(run_dir: str):
     """(ChunkedIQLState, run config dict) of a koch offline run folder."""
-    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, read_config
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, config_from_json, read_config
     rc = read_config(run_dir)
     if "chunked" not in rc or "chunked_iql" not in rc:
         raise CheckpointError(f"{run_dir}/config.json: no 'chunked' / 'chunked_iql' section — not a koch offline run")
-    ccfg = chunked.ChunkedConfig(**rc["chunked"])
-    hp = chunked_iql.ChunkedIQLConfig(**rc["chunked_iql"])
+    ccfg = config_from_json(chunked.ChunkedConfig, rc["chunked"], f"{run_dir}/config.json: chunked")
+    hp = config_from_json(chunked_iql.ChunkedIQLConfig, rc["chunked_iql"], f"{run_dir}/config.json: chunked_iql")
     target = {"iql": chunked_iql.create(jax.random.PRNGKey(0), ccfg, hp), "rng": jax.random.PRNGKey(0)}
     ck = RunCheckpoints(run_dir)
     state = ck.restore(target)

@@ -59,3 +59,31 @@ def test_legacy_values_are_valid_settings(cls):
     assert kw, f"{cls.__name__} has no legacy fields"
     cfg = cls(**({"task": "reach"} if cls is OnlineConfig else {}), **kw)
     assert all(getattr(cfg, k) == v for k, v in kw.items())
+
+
+def test_offline_folder_from_before_fused_adam_loads(tmp_path):
+    # an offline folder written before IQLConfig had fused_optimizer / scan_unroll (per-leaf Adam state)
+    import jax
+    import numpy as np
+
+    from rewind_jax.rl import iql
+    from rewind_jax.rl.offline import load_offline_checkpoint
+    old = iql.IQLConfig(hidden_dims=(16,), num_critics=2, batch_size=8, fused_optimizer=False, scan_unroll=1)
+    run = str(tmp_path / "offline")
+    state = iql.create(jax.random.PRNGKey(0), 6, 2, old)
+    ck = RunCheckpoints(run, {"iql": config_to_json(old), "offline_dims": {"obs_dim": 6, "act_dim": 2}})
+    ck.save_last(7, {"iql": state, "rng": jax.random.PRNGKey(1)})
+    ck.close()
+    path = os.path.join(run, "config.json")
+    saved = json.load(open(path))
+    del saved["iql"]["fused_optimizer"], saved["iql"]["scan_unroll"]
+    json.dump(saved, open(path, "w"))
+    got, cfg, _ = load_offline_checkpoint(run)
+    assert cfg.fused_optimizer is False and cfg.scan_unroll == 1
+    for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a field this version does not know is refused by name
+    saved["iql"]["from_the_future"] = 1
+    json.dump(saved, open(path, "w"))
+    with pytest.raises(CheckpointError, match=r"offline/config.json: iql: \['from_the_future'\] are not fields of IQLConfig"):
+        load_offline_checkpoint(run)

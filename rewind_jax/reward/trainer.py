@@ -304,12 +304,12 @@ def load_reward_checkpoint(run_dir: str, which: str = "best"):
 
     which: "best" (falls back to "last" when the run had no held-out store) or "last".
     """
-    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, read_config
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, config_from_json, read_config
     cfg = read_config(run_dir)
     if "model" not in cfg:
         raise CheckpointError(f"{run_dir}/config.json: no 'model' section — not a reward run folder")
-    model_cfg = RewardModelConfig(**cfg["model"])
-    train_cfg = RewardTrainConfig(**cfg.get("reward", {}))
+    model_cfg = config_from_json(RewardModelConfig, cfg["model"], f"{run_dir}/config.json: model")
+    train_cfg = config_from_json(RewardTrainConfig, cfg.get("reward", {}), f"{run_dir}/config.json: reward")
     ckpt = RunCheckpoints(run_dir)
     if which == "best" and ckpt.latest_step("best") is None:
         which = "last"

@@ -156,12 +156,12 @@ def _to_next(step: int, every: int) -> int:
 
 def load_offline_checkpoint(run_dir: str):
     """(IQLState, IQLConfig, run config dict) from an offline run folder (restores on any device)."""
-    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, read_config
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, config_from_json, read_config
     cfg = read_config(run_dir)
     dims = cfg.get("offline_dims")
     if dims is None or "iql" not in cfg:
         raise CheckpointError(f"{run_dir}/config.json: no 'offline_dims'/'iql' — not an offline run folder")
-    iql_cfg = iql.IQLConfig(**cfg["iql"])
+    iql_cfg = config_from_json(iql.IQLConfig, cfg["iql"], f"{run_dir}/config.json: iql")
     target = {"iql": iql.create(jax.random.PRNGKey(0), dims["obs_dim"], dims["act_dim"], iql_cfg),
               "rng": jax.random.PRNGKey(0)}
     ckpt = RunCheckpoints(run_dir)

@@ -816,11 +816,11 @@ def _full_target(cfg: dict, sac_cfg: sac.SACConfig) -> dict:
 
 
 def _online_config(run_dir: str) -> tuple[dict, sac.SACConfig]:
-    from rewind_jax.checkpoint import CheckpointError, read_config
+    from rewind_jax.checkpoint import CheckpointError, config_from_json, read_config
     cfg = read_config(run_dir)
     if cfg.get("online_dims") is None or "sac" not in cfg or "online" not in cfg:
         raise CheckpointError(f"{run_dir}/config.json: no 'online_dims'/'online'/'sac' — not an online run folder")
-    return cfg, sac.SACConfig(**cfg["sac"])
+    return cfg, config_from_json(sac.SACConfig, cfg["sac"], f"{run_dir}/config.json: sac")
 
 
 def load_online_state(run_dir: str) -> tuple[dict, dict]:
