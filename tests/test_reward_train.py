@@ -1,5 +1,6 @@
 """Reward phase: learning on a small problem, checkpoints, bit-for-bit resume, multi-device parity, CLI."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -103,11 +104,13 @@ def test_checkpoint_round_trip_gives_same_rewards(stores, tmp_path):
 
 def test_other_config_refused(stores, tmp_path):
     train, held = stores
-    train_reward(MODEL, SAMPLER, CFG, train, str(tmp_path / "r"), progress=False, stop_after=2,
-                 run_config={"model": {"d_model": 32}})
-    with pytest.raises(CheckpointError, match="another config.*d_model"):
-        train_reward(MODEL, SAMPLER, CFG, train, str(tmp_path / "r"), progress=False, resume=True,
-                     run_config={"model": {"d_model": 64}})
+    train_reward(MODEL, SAMPLER, CFG, train, str(tmp_path / "r"), progress=False, stop_after=2)
+    with pytest.raises(CheckpointError, match="another config.*model.d_model"):
+        train_reward(dataclasses.replace(MODEL, d_model=2 * MODEL.d_model), SAMPLER, CFG, train, str(tmp_path / "r"),
+                     progress=False, resume=True)
+    with pytest.raises(CheckpointError, match="another config.*reward.lr"):
+        train_reward(MODEL, SAMPLER, dataclasses.replace(CFG, lr=CFG.lr / 2), train, str(tmp_path / "r"),
+                     progress=False, resume=True)
 
 
 def test_dims_mismatch_is_clear(stores):

@@ -249,10 +249,13 @@ def train_reward(model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig, t
     ``stop_after`` ends the loop early at that step (used to test kill-and-resume). Returns a summary.
     """
     from tqdm.auto import tqdm
-    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, config_to_json
     from rewind_jax.logging import MetricsLogger
 
-    run_config = dict(run_config or {"model": dataclasses.asdict(model_cfg)})
+    run_config = dict(run_config or {})
+    # The configs this run uses (loaders rebuild the model and state from these two sections).
+    run_config["model"] = config_to_json(model_cfg)
+    run_config["reward"] = config_to_json(train_cfg)
     # Which encoders made the training data: later phases refuse stores encoded otherwise.
     run_config["data_metadata"] = {k: target.metadata.get(k) for k in ("frame_encoder", "text_encoder", "source")}
     if not resume and os.path.exists(os.path.join(out_dir, "checkpoints", "last")) and \

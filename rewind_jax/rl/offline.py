@@ -76,7 +76,7 @@ def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cf
     Returns a summary with the final step and the last metrics. ``stop_after`` ends early (tests).
     """
     from tqdm.auto import tqdm
-    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints
+    from rewind_jax.checkpoint import CheckpointError, RunCheckpoints, config_to_json
     from rewind_jax.logging import MetricsLogger
 
     os.makedirs(out_dir, exist_ok=True)
@@ -93,6 +93,7 @@ def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cf
     chunk = check_transition_chunks(arrays, info, cfg.label.action_chunk, iql_cfg.gamma, t_path)
     obs_dim, act_dim = int(arrays["obs"].shape[1]), int(arrays["actions"].shape[1])
     run_config = dict(run_config or {})
+    run_config["iql"] = config_to_json(iql_cfg)  # the config this run uses (load_offline_checkpoint reads it)
     run_config["offline_dims"] = {"obs_dim": obs_dim, "act_dim": act_dim, "obs_layout": info.get("obs_layout"),
                                   "action_chunk": chunk}
     ckpt_dir_last = os.path.join(out_dir, "checkpoints", "last")
