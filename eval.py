@@ -154,7 +154,7 @@ def check_store_dims(store, model_cfg, flag: str, path: str, run_dir: str) -> No
 def run_reward(a: RewardArgs) -> dict:
     from rewind_jax.data.loading import open_store
     from rewind_jax.eval.reward_eval import evaluate_reward, format_table, write_figures, write_metrics
-    from rewind_jax.reward.model import prefix_rewards
+    from rewind_jax.reward.model import final_rewards, prefix_rewards
     from rewind_jax.reward.trainer import load_reward_checkpoint
 
     if a.chunk_size < 1:
@@ -164,6 +164,9 @@ def run_reward(a: RewardArgs) -> dict:
 
     def reward_fn(frames, lengths, text):
         return prefix_rewards(params, frames, lengths, text, cfg=model_cfg)
+
+    def final_fn(frames, lengths, text):
+        return final_rewards(params, frames, lengths, text, cfg=model_cfg)
 
     stores = {}
     for split, p in splits.items():
@@ -177,7 +180,7 @@ def run_reward(a: RewardArgs) -> dict:
         stores[split] = (demo, roll)
 
     results = {split: evaluate_reward(reward_fn, demo, roll, chunk_size=a.chunk_size, video_score=a.video_score,
-                                      drop_first_prefix=a.drop_first_prefix)
+                                      drop_first_prefix=a.drop_first_prefix, final_fn=final_fn)
                for split, (demo, roll) in stores.items()}
     out = a.out or os.path.join(a.ckpt, "eval")
     report = {

@@ -101,7 +101,7 @@ def run_pipeline(cfg: PipelineConfig, out: str, progress: bool = True, stop_afte
     from rewind_jax.envs.metaworld import MetaWorldConfig
     from rewind_jax.eval.curves import learning_curves
     from rewind_jax.eval.reward_eval import evaluate_reward, format_table, write_figures, write_metrics
-    from rewind_jax.reward.model import prefix_rewards
+    from rewind_jax.reward.model import final_rewards, prefix_rewards
     from rewind_jax.reward.trainer import load_reward_checkpoint, train_reward
     from rewind_jax.rl.offline import train_offline
     from rewind_jax.rl.online import train_online
@@ -157,8 +157,10 @@ def run_pipeline(cfg: PipelineConfig, out: str, progress: bool = True, stop_afte
         stage("reward metrics")
         params, model_cfg, _ = load_reward_checkpoint(r_dir, "best")
         reward_fn = lambda f, l, t: prefix_rewards(params, f, l, t, cfg=model_cfg)  # noqa: E731
-        metrics = {"eval": evaluate_reward(reward_fn, stores["eval_demos"], stores["eval_rollouts"]),
-                   "train": evaluate_reward(reward_fn, stores["train_demos"])}
+        final_fn = lambda f, l, t: final_rewards(params, f, l, t, cfg=model_cfg)  # noqa: E731
+        metrics = {"eval": evaluate_reward(reward_fn, stores["eval_demos"], stores["eval_rollouts"],
+                                           final_fn=final_fn),
+                   "train": evaluate_reward(reward_fn, stores["train_demos"], final_fn=final_fn)}
         ev_dir = os.path.join(r_dir, "eval")
         write_metrics(metrics, ev_dir)
         for split, m in metrics.items():

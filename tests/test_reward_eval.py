@@ -126,6 +126,23 @@ def test_evaluate_reward_known_metrics():
     assert len(m["reward_curves"]["demo"]) == 6 and len(m["reward_curves"]["rollout"]) == 12
 
 
+def test_final_fn_gives_the_same_metrics_with_one_clip_per_mismatched_pair():
+    full = evaluate_reward(FakeReward(), demo_store(), rollout_store(), chunk_size=16)
+    fake, rows = FakeReward(), []
+
+    def final_fn(frames, lengths, text):  # FakeReward's entry at length - 1
+        rows.append(frames.shape[0])
+        return fake(frames, lengths, text)[np.arange(len(lengths)), lengths - 1]
+
+    fast = evaluate_reward(FakeReward(), demo_store(), rollout_store(), chunk_size=16, final_fn=final_fn)
+    for k in ("demo_alignment", "confusion", "rollout_ranking", "input_robustness", "reward_curves"):
+        assert fast[k] == full[k], k
+    # 6 demos x 2 other tasks = 12 mismatched pairs, one call of padded rows; the other 22 pairs as curves
+    assert rows == [16] and fast["settings"]["pairs"] == 34 and fast["settings"]["reward_calls"] == 3
+    with pytest.raises(ValueError, match=r"final_fn: expected output shape \(16,\)"):
+        evaluate_reward(FakeReward(), demo_store(), chunk_size=16, final_fn=lambda f, l, t: np.zeros((16, 3)))
+
+
 def test_rollouts_inside_demo_store_and_options():
     m = evaluate_reward(FakeReward(), demo_store(with_rollouts=True), video_score="mean", drop_first_prefix=True)
     rr = m["rollout_ranking"]

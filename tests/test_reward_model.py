@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rewind_jax.data.clips import clip_indices
-from rewind_jax.reward.model import (RewardModelConfig, ReWiNDTransformer, count_params, init_params,
+from rewind_jax.reward.model import (RewardModelConfig, ReWiNDTransformer, count_params, final_rewards, init_params,
                                      prefix_rewards)
 
 jax.config.update("jax_default_matmul_precision", "highest")
@@ -175,3 +175,14 @@ def test_prefix_rewards_equals_per_prefix_computation(small_params):
     for b, L in enumerate(lengths):
         assert np.all(got[b, L:] == 0.0)
         assert np.all((got[b, :L] > 0) & (got[b, :L] < 1))
+
+
+def test_final_rewards_are_the_last_prefix(small_params):
+    rng = np.random.default_rng(7)
+    lengths = np.array([1, 5, 16, 23, 40], np.int32)
+    frames = rng.standard_normal((5, 40, SMALL.frame_dim)).astype(np.float32)
+    text = rng.standard_normal((5, SMALL.text_dim)).astype(np.float32)
+    full = np.asarray(prefix_rewards(small_params, frames, lengths, text, cfg=SMALL))
+    got = np.asarray(final_rewards(small_params, frames, lengths, text, cfg=SMALL))
+    assert got.shape == (5,) and got.dtype == np.float32
+    np.testing.assert_allclose(got, full[np.arange(5), lengths - 1], atol=1e-6, rtol=0)

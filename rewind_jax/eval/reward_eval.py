@@ -3,8 +3,10 @@
 A reward function is any callable
     reward_fn(frames (B, T, D) float32 zero-padded, lengths (B,) int32, text (B, E) float32) -> (B, T)
 whose entry [b, t] is the reward of the prefix frames[b, :t+1] under text[b] (entries t >= length
-are ignored). Every (trajectory, instruction) pair the metrics need is gathered first and evaluated
-in a few calls of one fixed shape (chunk_size, T_pad, D), so a compiled reward_fn compiles once.
+are ignored). An optional final_fn(frames, lengths, text) -> (B,) gives reward_fn's entry at length - 1
+alone; the confusion matrix's mismatched pairs then cost one clip each instead of a whole curve.
+Every (trajectory, instruction) pair the metrics need is gathered first and evaluated in a few calls
+of one fixed shape (chunk_size, T_pad, D), so a compiled reward_fn compiles once.
 
     metrics = evaluate_reward(reward_fn, demo_store, rollout_store)
     print(format_table(metrics))
@@ -32,8 +34,12 @@ def batched_prefix_rewards(
     texts,
     chunk_size: int = 64,
     time_multiple: int = 16,
+    final_only: bool = False,
 ) -> tuple[list[np.ndarray], int]:
     """Prefix rewards of many (trajectory, text) pairs in fixed-shape chunks.
+
+    ``final_only``: ``reward_fn`` returns (B,) whole-trajectory rewards (a final_fn); each pair's entry is
+    then a 1-element array holding it.
 
     Args:
       trajectories: list of (T_k, D) frame embeddings.
@@ -72,10 +78,12 @@ def batched_prefix_rewards(
             text[i] = txt[r]
         rew = np.asarray(reward_fn(frames, lengths, text))
         calls += 1
-        if rew.shape != (b, t_pad):
-            raise ValueError(f"reward_fn: expected output shape {(b, t_pad)} (B, T), found {rew.shape}")
+        want = (b,) if final_only else (b, t_pad)
+        if rew.shape != want:
+            raise ValueError(f"{'final_fn' if final_only else 'reward_fn'}: expected output shape {want}, "
+                             f"found {rew.shape}")
         for i, r in enumerate(rows):
-            out[r] = rew[i, :lens[r]].astype(np.float64)
+            out[r] = (rew[i:i + 1] if final_only else rew[i, :lens[r]]).astype(np.float64)
             if not np.all(np.isfinite(out[r])):
                 raise ValueError(f"reward_fn: non-finite reward for pair {r} (trajectory {idx[r]})")
     return out, calls
@@ -100,6 +108,7 @@ def evaluate_reward(
     video_score: str = "final",
     drop_first_prefix: bool = False,
     keep_curves: bool = True,
+    final_fn: RewardFn | None = None,
 ) -> dict:
     """Compute every reward metric of the paper (§9) on one demo store (+ optional rollouts).
 
@@ -117,6 +126,8 @@ def evaluate_reward(
       drop_first_prefix: drop the 1-frame prefix before the correlations (the release does; the
         model is not trained on it).
       keep_curves: include "reward_curves" (matched-instruction prefix rewards) for figures.
+      final_fn: optional whole-trajectory reward (see the module docstring) for the confusion matrix's
+        mismatched pairs, whose curves no metric uses; the results are the same.
     Returns:
       JSON-ready dict: "schema", "tasks", "n_demos", "demo_alignment", "confusion" {"tasks",
       "matrix", "summary"}, "rollout_ranking" (or None), "input_robustness" (or None), "settings",
@@ -160,8 +171,20 @@ def evaluate_reward(
         pair_traj.append(k + offset), pair_text.append(r_store.instructions[row])
         roles.append(("rollout", k, t, row))
 
-    rewards, calls = batched_prefix_rewards(reward_fn, all_trajs, pair_traj, np.stack(pair_text),
-                                            chunk_size=chunk_size, time_multiple=time_multiple)
+    # Mismatched confusion pairs need only the whole-video reward: one clip each through final_fn.
+    final_pair = [final_fn is not None and role == "confusion" and t != int(demo_store.traj_task[k])
+           for role, k, t, _ in roles]
+    rewards, calls = [None] * len(roles), 0
+    for final_only in (False, True):
+        sel = [i for i, f in enumerate(final_pair) if f == final_only]
+        if not sel:
+            continue
+        got, n = batched_prefix_rewards(final_fn if final_only else reward_fn, all_trajs,
+                                        [pair_traj[i] for i in sel], np.stack([pair_text[i] for i in sel]),
+                                        chunk_size=chunk_size, time_multiple=time_multiple, final_only=final_only)
+        calls += n
+        for i, r in zip(sel, got):
+            rewards[i] = r
     cut = (lambda r: r[1:]) if drop_first_prefix else (lambda r: r)
 
     # Confusion matrix + alignment.

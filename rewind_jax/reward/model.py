@@ -212,3 +212,14 @@ def prefix_rewards(params, frames, lengths, text, *, cfg: RewardModelConfig, chu
     rewards = jax.lax.map(one_clip, flat, batch_size=chunk).reshape(b, t)
     valid = jnp.arange(t)[None, :] < lengths[:, None]
     return jnp.where(valid, rewards, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "dtype"))
+def final_rewards(params, frames, lengths, text, *, cfg: RewardModelConfig, dtype=jnp.float32):
+    """Reward of each whole trajectory: frames (B, T, D) zero-padded, lengths (B,), text (B, E) -> (B,)
+    float32, equal to ``prefix_rewards(...)[b, lengths[b] - 1]`` at the cost of one clip per row."""
+    nf = cfg.num_frames
+    idx = jax.vmap(lambda L: clip_indices(L, nf))(lengths)  # (B, nf)
+    clips = jnp.take_along_axis(frames, idx[:, :, None], axis=1)  # (B, nf, D)
+    out = ReWiNDTransformer(cfg, dtype=dtype).apply({"params": params}, clips, text, deterministic=True)
+    return jnp.take_along_axis(out, last_real_position(lengths, nf)[:, None], axis=1)[:, 0]
