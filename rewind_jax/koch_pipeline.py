@@ -333,18 +333,15 @@ def label_demos(params, model_cfg, stores: dict, label: LabelConfig, n: int) -> 
     base = per_view[views[0]]
     rewards = np.mean([per_view[v]["rewards"] for v in views], axis=0).astype(np.float32)
     s0 = subs[views[0]]
-    obs, nxt = [], []
-    rows = np.stack([base["traj"], base["instruction"], base["t"]], 1)
-    for k, i, t in rows:
-        o = int(s0.offsets[k])
-        parts = lambda tt: np.concatenate([s0.instructions[i]] +  # noqa: E731
-                                          [subs[v].frames[o + tt].astype(np.float32) for v in views] +
-                                          [to_unit(s0.proprio[o + tt])])
-        obs.append(parts(t))
-        nxt.append(parts(t + 1))
-    actions = to_unit(base["actions"])
-    arrays = {"obs": np.stack(obs), "next_obs": np.stack(nxt), "rewards": rewards, "dones": base["dones"],
-              "actions": actions}
+    row = s0.offsets[base["traj"]].astype(np.int64) + base["t"]  # frame row of each transition's s
+
+    def parts(rows):  # (R, text | views | proprio) in one gather per part
+        return np.concatenate([s0.instructions[base["instruction"]].astype(np.float32)] +
+                              [subs[v].frames[rows].astype(np.float32) for v in views] +
+                              [to_unit(s0.proprio[rows])], axis=1)
+
+    arrays = {"obs": parts(row), "next_obs": parts(row + 1), "rewards": rewards, "dones": base["dones"],
+              "actions": to_unit(base["actions"])}
     return {"arrays": arrays, "traj": base["traj"], "t": base["t"]}
 
 

@@ -117,3 +117,46 @@ def test_koch_sim_dinov2_views_reward_and_offline(tmp_path):
     assert online["env_steps"] == 120 and online["rollouts"] == 2
     rounds = [json.loads(l) for l in open(f"{out}/online/metrics.jsonl") if "round/seconds" in l]
     assert any("train/critic_loss" in r and np.isfinite(r["train/critic_loss"]) for r in rounds)
+
+
+def test_label_demos_layout():
+    """Demo transitions: obs = [instruction | every view's frame t | proprio t in [-1, 1]], next_obs the
+    same at t + 1, once per (demo, training instruction), rewards the mean over views of label_store's."""
+    import jax
+    from rewind_jax.data.store import TrajectoryStore
+    from rewind_jax.koch_pipeline import label_demos, to_unit
+    from rewind_jax.reward.labeling import LabelConfig, label_store
+    from rewind_jax.reward.model import RewardModelConfig, init_params
+
+    rng = np.random.default_rng(0)
+    lens = [5, 4, 6]
+    mcfg = RewardModelConfig(frame_dim=6, text_dim=3, d_model=16, num_heads=2, num_layers=1, ff_dim=16,
+                             head_dim=8, num_frames=4)
+    instr = {"a": rng.normal(size=(2, 3)).astype(np.float32), "b": rng.normal(size=(3, 3)).astype(np.float32)}
+    proprio = [rng.uniform(0, 100, (t, 12)).astype(np.float32) for t in lens]
+    actions = [rng.uniform(0, 100, (t, 12)).astype(np.float32) for t in lens]
+
+    def store(seed):
+        r = np.random.default_rng(seed)
+        return TrajectoryStore.build([r.normal(size=(t, 6)).astype(np.float32) for t in lens], ["a", "b", "a"],
+                                     instr, outcomes=["demo"] * 3, proprio=proprio, actions=actions)
+    stores = {"top": store(1), "side": store(2)}
+    params = init_params(jax.random.key(0), mcfg)
+    lab = label_demos(params, mcfg, stores, LabelConfig(), n=2)  # the first two demos only
+    arr = lab["arrays"]
+    n_expected = (lens[0] - 1) * 2 + (lens[1] - 1) * 3  # transitions x training instructions of the task
+    assert arr["obs"].shape == (n_expected, 3 + 6 + 6 + 12) and arr["next_obs"].shape == arr["obs"].shape
+    assert arr["obs"].dtype == np.float32 and arr["actions"].shape == (n_expected, 12)
+    ref = [label_store(params, mcfg, TrajectoryStore.build(
+        [s.trajectory(k) for k in range(2)], ["a", "b"], instr, outcomes=["demo"] * 2, proprio=proprio[:2],
+        actions=actions[:2]), LabelConfig())[0] for s in stores.values()]
+    np.testing.assert_allclose(arr["rewards"], (ref[0]["rewards"] + ref[1]["rewards"]) / 2, rtol=1e-6)
+    s0 = stores["top"]
+    for r in range(n_expected):
+        k, i, t = int(lab["traj"][r]), int(ref[0]["instruction"][r]), int(lab["t"][r])
+        for key, tt in (("obs", t), ("next_obs", t + 1)):
+            o = int(s0.offsets[k]) + tt
+            want = np.concatenate([s0.instructions[i], stores["top"].frames[o].astype(np.float32),
+                                   stores["side"].frames[o].astype(np.float32), to_unit(proprio[k][tt])])
+            np.testing.assert_array_equal(arr[key][r], want)
+        np.testing.assert_array_equal(arr["actions"][r], to_unit(actions[k][t]))
