@@ -23,6 +23,9 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import kernel_summary, trace_call  # noqa: E402
+
 # dense peak FLOP/s by device kind and precision (NVIDIA datasheets, SXM parts, no sparsity)
 PEAKS = {
     "NVIDIA H100 80GB HBM3": {"bfloat16": 989.4e12, "tf32": 494.7e12, "float32": 66.9e12},
@@ -69,6 +72,10 @@ def main(argv=None):
     ap.add_argument("--min-time", type=float, default=1.0, help="seconds of timed calls per point")
     ap.add_argument("--no-torch", action="store_true", help="skip the PyTorch reference")
     ap.add_argument("--torch-compile", action="store_true", help="also time torch.compile(model)")
+    ap.add_argument("--trace-dir", default=None,
+                    help="profile one call of each model at the largest batch of each dtype into this folder "
+                         "(JAX: kernel summary from the perfetto trace; torch: torch.profiler CUDA times)")
+    ap.add_argument("--fuse-qkv", action="store_true", help="also time our model with one fused q/k/v matmul")
     ap.add_argument("--attention", default="xla,cudnn",
                     help="JAX attention kernels timed for 16-bit dtypes (float32 always uses xla); "
                          "cudnn is skipped off GPUs")
@@ -130,9 +137,12 @@ def main(argv=None):
         attns = ["xla"] if dtype == "float32" else [
             k for k in a.attention.split(",") if k != "cudnn" or dev.platform == "gpu"]
         fwds = {k: jax.jit(Dinov2(cfg, dtype=jdt, attention=k).apply) for k in attns}
+        if a.fuse_qkv:
+            fwds[attns[-1] + "_fusedqkv"] = jax.jit(Dinov2(cfg, dtype=jdt, attention=attns[-1], fuse_qkv=True).apply)
         if len(fwds) > 1:  # the kernels must compute the same embeddings
             e = {k: np.asarray(f(params, jnp.asarray(x0, jdt))) for k, f in fwds.items()}
-            record[f"parity_{dtype}_max_abs_diff_" + "_vs_".join(e)] = float(np.abs(e[attns[0]] - e[attns[1]]).max())
+            for k in list(e)[1:]:
+                record[f"parity_{dtype}_max_abs_diff_{attns[0]}_vs_{k}"] = float(np.abs(e[attns[0]] - e[k]).max())
         tmodel = None
         if torch is not None:
             tmodel = ref.to(tdev).to({"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype])
@@ -149,6 +159,10 @@ def main(argv=None):
                     _fill(row, name, t, b, record, dtype, a.f32_precision, dev.device_kind)
                 except Exception as e:  # e.g. out of memory at the largest batches
                     row[f"{name}_error"] = repr(e)[:300]
+                if a.trace_dir and b == batches[-1]:
+                    path = trace_call(lambda: fwd(params, x), os.path.join(a.trace_dir, f"{name}_{dtype}_b{b}"))
+                    record.setdefault("profiles", {})[f"{name}_{dtype}_b{b}"] = (
+                        kernel_summary(path, top=25) if path else {"error": "no trace written"})
             row["jax_attention"] = attns[0]
             if tmodel is not None:
                 tx = torch.from_numpy(np.array(x.astype(jnp.float32))).permute(0, 3, 1, 2).contiguous()
@@ -160,6 +174,8 @@ def main(argv=None):
                             t = _timeit(lambda: m(pixel_values=tx), sync, min_time, min_iters)
                         kind = torch.cuda.get_device_name(0) if tdev == "cuda" else dev.device_kind
                         _fill(row, name, t, b, record, dtype, a.f32_precision, kind)
+                        if a.trace_dir and b == batches[-1] and tdev == "cuda":
+                            record.setdefault("profiles", {})[f"{name}_{dtype}_b{b}"] = _torch_profile(torch, m, tx, sync)
                     except Exception as e:
                         row[f"{name}_error"] = repr(e)[:300]
             if "torch_images_per_s" in row:
@@ -175,6 +191,25 @@ def main(argv=None):
     save()
     print(f"wrote {a.out}")
     return record
+
+
+def _torch_profile(torch, model, tx, sync, top: int = 25) -> dict:
+    """CUDA kernel times of one forward under torch.profiler (same fields as _common.kernel_summary)."""
+    from torch.profiler import ProfilerActivity, profile
+    with torch.inference_mode():
+        sync(model(pixel_values=tx))
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            sync(model(pixel_values=tx))
+    ev = [e for e in prof.events() if getattr(e, "device_type", None) == torch.autograd.DeviceType.CUDA]
+    by: dict = {}
+    for e in ev:
+        c, d = by.get(e.name, (0, 0.0))
+        by[e.name] = (c + 1, d + e.device_time_total)
+    busy = sum(d for _, d in by.values())
+    rows = sorted(by.items(), key=lambda kv: -kv[1][1])
+    return {"kernels": len(ev), "busy_us": busy,
+            "top": [{"name": n[:160], "count": c, "us": d, "share": d / busy if busy else None}
+                    for n, (c, d) in rows[:top]]}
 
 
 def _fill(row, name, t, b, record, dtype, f32, kind):

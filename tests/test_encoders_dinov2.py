@@ -54,10 +54,12 @@ def test_matches_transformers(checkpoint, hw):
     with torch.no_grad():
         out = m(torch.from_numpy(x).permute(0, 3, 1, 2))
     f = jax.jit(lambda p, x: (Dinov2(cfg).apply(p, x, tokens=True), Dinov2(cfg).apply(p, x),
-                              Dinov2(cfg, pooling="patch_mean").apply(p, x)))
-    tokens, cls, mean = (np.asarray(a) for a in f(params, x))
+                              Dinov2(cfg, pooling="patch_mean").apply(p, x),
+                              Dinov2(cfg, fuse_qkv=True).apply(p, x)))
+    tokens, cls, mean, cls_fused = (np.asarray(a) for a in f(params, x))
     np.testing.assert_allclose(tokens, out.last_hidden_state.numpy(), atol=1e-5, rtol=0)
     np.testing.assert_allclose(cls, out.pooler_output.numpy(), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(cls_fused, out.pooler_output.numpy(), atol=1e-5, rtol=0)
     ref_mean = out.last_hidden_state[:, 1 + reg:].mean(1).numpy()
     np.testing.assert_allclose(mean, ref_mean, atol=1e-5, rtol=0)
 

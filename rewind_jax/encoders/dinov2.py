@@ -150,10 +150,24 @@ def resolve_attention(attention: str, dtype) -> str:
     return attention
 
 
+class _DenseParams(nn.Module):
+    """The kernel (and bias) of an ``nn.Dense(features)`` under the same names, returned unapplied."""
+
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, in_features: int):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (in_features, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
+        return kernel, bias
+
+
 class _Attention(nn.Module):
     cfg: Dinov2Config
     dtype: Any
     attention: str = "xla"
+    fuse_qkv: bool = False
 
     @nn.compact
     def __call__(self, x):
@@ -161,9 +175,16 @@ class _Attention(nn.Module):
         b, n, d = x.shape
         hd = d // c.num_heads
         dense = lambda name, bias=True: nn.Dense(d, use_bias=bias, dtype=self.dtype, name=name)
-        q = dense("query", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
-        k = dense("key", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
-        v = dense("value", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
+        if self.fuse_qkv:  # one (d, 3d) matmul over the same three parameter sets
+            ps = [_DenseParams(d, c.qkv_bias, name=a)(d) for a in ("query", "key", "value")]
+            y = x @ jnp.concatenate([k for k, _ in ps], axis=1).astype(self.dtype)
+            if c.qkv_bias:
+                y = y + jnp.concatenate([bb for _, bb in ps]).astype(self.dtype)
+            q, k, v = (t.reshape(b, n, c.num_heads, hd) for t in jnp.split(y, 3, axis=-1))
+        else:
+            q = dense("query", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
+            k = dense("key", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
+            v = dense("value", c.qkv_bias)(x).reshape(b, n, c.num_heads, hd)
         if self.attention == "cudnn":  # cuDNN's fused attention (16-bit inputs, NVIDIA GPUs)
             o = jax.nn.dot_product_attention(q, k, v, scale=hd ** -0.5, implementation="cudnn")
             return dense("out")(o.reshape(b, n, d))
@@ -177,13 +198,14 @@ class _Block(nn.Module):
     cfg: Dinov2Config
     dtype: Any
     attention: str = "xla"
+    fuse_qkv: bool = False
 
     @nn.compact
     def __call__(self, x):
         c = self.cfg
         ln = lambda name: nn.LayerNorm(epsilon=c.layer_norm_eps, dtype=self.dtype, name=name)
         ls = lambda name: self.param(name, nn.initializers.ones, (c.hidden_size,), jnp.float32)
-        h = _Attention(c, self.dtype, self.attention, name="attention")(ln("norm1")(x))
+        h = _Attention(c, self.dtype, self.attention, self.fuse_qkv, name="attention")(ln("norm1")(x))
         x = x + h * ls("layer_scale1").astype(self.dtype)
         h = nn.Dense(c.mlp_dim, dtype=self.dtype, name="fc1")(ln("norm2")(x))
         h = nn.Dense(c.hidden_size, dtype=self.dtype, name="fc2")(nn.gelu(h, approximate=False))
@@ -204,6 +226,8 @@ class Dinov2(nn.Module):
     dtype: Any = jnp.float32
     pooling: str = "cls"
     attention: str = "auto"
+    fuse_qkv: bool = False
+    """One (hidden, 3 x hidden) matmul for query, key and value (same parameters, same tree)."""
 
     @nn.compact
     def __call__(self, pixels: jnp.ndarray, tokens: bool = False) -> jnp.ndarray:
@@ -230,7 +254,7 @@ class Dinov2(nn.Module):
         x = jnp.concatenate(parts + [x], axis=1)
         attention = resolve_attention(self.attention, self.dtype)
         for i in range(c.num_layers):
-            x = _Block(c, self.dtype, attention, name=f"layer_{i}")(x)
+            x = _Block(c, self.dtype, attention, self.fuse_qkv, name=f"layer_{i}")(x)
         x = nn.LayerNorm(epsilon=c.layer_norm_eps, dtype=self.dtype, name="layernorm")(x)
         if tokens:
             return x.astype(jnp.float32)
