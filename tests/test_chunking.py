@@ -144,6 +144,16 @@ def test_log_prob_matches_direct_computation():
     assert float(kl.min()) > 1e-3
     np.testing.assert_allclose(t1 - t2, 3.0 * TINY.gamma * (1 - batch["dones"]) * kl, rtol=1e-3, atol=1e-5)
     assert float(t1[2]) == 2.0  # terminal: reward only
+    # a floor on the prior's log-std: the KL (in the target and kl_to_prior) uses the floored prior
+    p_mean, p_log_std = apply({"params": state.prior_actor_params}, batch["next_obs"])
+    floor = float(jnp.median(p_log_std))
+    floored = moved.replace(config=dataclasses.replace(TINY, prior_log_std_min=floor))
+    kl_f = nets.gaussian_kl(*apply({"params": moved.actor.params}, batch["next_obs"]), p_mean,
+                            jnp.maximum(p_log_std, floor))
+    _, kl1_f = jax.jit(chunked.critic_target)(floored, jax.random.key(4), batch)
+    np.testing.assert_allclose(kl1_f, kl_f, rtol=1e-5)
+    np.testing.assert_allclose(chunked.kl_to_prior(floored, moved.actor.params, batch["next_obs"]), kl_f, rtol=1e-5)
+    assert not np.allclose(kl_f, kl, rtol=1e-3)
 
 
 def _toy_return(cfg, actor_params, obs):

@@ -67,6 +67,21 @@ def test_gaussian_kl_matches_monte_carlo_on_squashed_samples():
     assert float(nets.gaussian_kl(mp, sp, mp, sp)[0]) == pytest.approx(0.0, abs=1e-6)
 
 
+def test_prior_kl_floor_matches_closed_form():
+    m, ls = jnp.array([[0.1, -0.2, 0.3]]), jnp.array([[-1.0, -0.5, -1.5]])
+    pm, pls = jnp.array([[0.0, 0.1, 0.2]]), jnp.array([[-6.0, -1.0, -2.5]])  # a near-deterministic member
+    closed = lambda m, s, pm, ps: float(np.sum(np.log(ps / s) + (s**2 + (m - pm) ** 2) / (2 * ps**2) - 0.5))
+    args = [np.asarray(x, np.float64)[0] for x in (m, ls, pm, pls)]
+    ref = closed(args[0], np.exp(args[1]), args[2], np.exp(args[3]))
+    assert float(nets.prior_kl(m, ls, pm, pls)[0]) == pytest.approx(ref, rel=1e-5)  # no floor: gaussian_kl
+    assert ref > 1e4
+    floored = closed(args[0], np.exp(args[1]), args[2], np.exp(np.maximum(args[3], -2.0)))
+    assert float(nets.prior_kl(m, ls, pm, pls, -2.0)[0]) == pytest.approx(floored, rel=1e-5)
+    assert floored < 10.0
+    # a floor below every prior log-std changes nothing
+    assert float(nets.prior_kl(m, ls, pm, pls, -7.0)[0]) == pytest.approx(ref, rel=1e-6)
+
+
 def test_policy_log_std_is_state_dependent_and_clipped_and_deterministic_is_tanh_mean():
     pol = nets.TanhGaussianPolicy(act_dim=2, hidden_dims=(16, 16), layer_norm=True)
     obs = jax.random.normal(jax.random.PRNGKey(0), (32, 5)) * 50.0

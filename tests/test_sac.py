@@ -107,6 +107,24 @@ def _tiny_sac(**kw):
     return sac.SACConfig(**{**dict(hidden_dims=(16, 16), num_critics=3, critics_sampled=2, utd=3, batch_size=8), **kw})
 
 
+def test_kl_prior_log_std_floor():
+    """The floor enters the actor's KL: at step 0 (actor = prior) KL is 0 without it and equals the
+    closed-form KL to the floored prior with it."""
+    obs = jax.random.normal(jax.random.PRNGKey(2), (3, 8, 5))
+    rows = {"obs": obs, "actions": jnp.zeros((3, 8, 2)), "rewards": jnp.ones((3, 8)), "next_obs": obs + 0.1,
+            "dones": jnp.zeros((3, 8))}
+    kls = {}
+    for floor in (None, 1.0):
+        s = sac.create(jax.random.PRNGKey(0), 5, 2, _tiny_sac(kl_alpha=10.0, prior_log_std_min=floor))
+        mean, log_std = s.actor.apply_fn({"params": s.actor.params}, obs[-1])
+        kls[floor] = float(jnp.mean(nets.gaussian_kl(mean, log_std, mean, jnp.maximum(log_std, floor or -1e9))))
+        _, m = sac.update(s, jax.random.PRNGKey(1), rows)
+        assert float(m["kl_to_prior"]) == pytest.approx(kls[floor], rel=1e-5, abs=1e-6)
+    assert kls[None] == 0.0 and kls[1.0] > 0.1
+    with pytest.raises(ValueError, match="prior_log_std_min"):
+        _tiny_sac(kl_alpha=10.0, prior_log_std_min=float("nan"))
+
+
 def test_warm_start_from_iql_gives_identical_actor_and_critics():
     icfg = iql.IQLConfig(hidden_dims=(16, 16), num_critics=3)
     istate = iql.create(jax.random.PRNGKey(0), 5, 2, icfg)

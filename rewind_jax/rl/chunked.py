@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -75,6 +76,9 @@ class ChunkedConfig:
     every task's alpha."""
     backup_kl: bool = True
     """Subtract gamma * alpha * KL(s') in the critic target, as in the paper."""
+    prior_log_std_min: float | None = None
+    """Floor on the prior's log-std inside every KL (None = none, the paper); e.g. -2.0 keeps a
+    near-deterministic AWR prior from making the KL, and the loss, huge."""
     utd: int = 5
     """Critic updates per actor update; ``update`` expects batches (utd, B, ...)."""
     batch_size: int = 256
@@ -100,6 +104,8 @@ class ChunkedConfig:
             ("num_critics", self.num_critics >= 1, ">= 1"),
             ("critics_sampled", 1 <= self.critics_sampled <= self.num_critics, "in [1, num_critics]"),
             ("kl_alpha", self.kl_alpha >= 0, ">= 0"),
+            ("prior_log_std_min", self.prior_log_std_min is None or math.isfinite(self.prior_log_std_min),
+             "None or a finite number"),
             ("utd", self.utd >= 1, ">= 1"),
             ("batch_size", self.batch_size >= 1, ">= 1"),
             ("tau", 0.0 < self.tau <= 1.0, "in (0, 1]"),
@@ -360,7 +366,7 @@ def kl_to_prior(state: ChunkedSACState, actor_params, obs: jax.Array) -> jax.Arr
     """KL(pi || pi_prior)(obs), (B,) nats, over the whole flattened chunk."""
     mean, log_std = state.actor.apply_fn({"params": actor_params}, obs)
     p_mean, p_log_std = state.actor.apply_fn({"params": state.prior_actor_params}, obs)
-    return nets.gaussian_kl(mean, log_std, p_mean, p_log_std)
+    return nets.prior_kl(mean, log_std, p_mean, p_log_std, state.config.prior_log_std_min)
 
 
 def critic_target(state: ChunkedSACState, key: jax.Array, batch: dict) -> tuple[jax.Array, jax.Array]:
@@ -373,7 +379,7 @@ def critic_target(state: ChunkedSACState, key: jax.Array, batch: dict) -> tuple[
     sub = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
     next_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub}, next_obs, next_a).min(axis=0)
     p_mean, p_log_std = state.actor.apply_fn({"params": state.prior_actor_params}, next_obs)
-    kl = nets.gaussian_kl(mean, log_std, p_mean, p_log_std)
+    kl = nets.prior_kl(mean, log_std, p_mean, p_log_std, cfg.prior_log_std_min)
     if cfg.backup_kl:
         next_q = next_q - state.kl_alpha * kl
     target = batch["rewards"] + cfg.gamma * (1.0 - batch["dones"]) * next_q
@@ -398,7 +404,7 @@ def _actor_step(state: ChunkedSACState, key: jax.Array, batch: dict) -> tuple[Ch
         mean, log_std = state.actor.apply_fn({"params": params}, obs)
         a, _ = nets.sample_tanh_gaussian(key, mean, log_std)
         q = state.critic.apply_fn({"params": state.critic.params}, obs, a).mean(axis=0)
-        kl = nets.gaussian_kl(mean, log_std, *prior)
+        kl = nets.prior_kl(mean, log_std, *prior, cfg.prior_log_std_min)
         return (state.kl_alpha * kl - q).mean(), (q, kl)
 
     (loss, (q, kl)), g = jax.value_and_grad(loss_fn, has_aux=True)(state.actor.params)

@@ -213,6 +213,16 @@ def gaussian_kl(mean_p: jax.Array, log_std_p: jax.Array, mean_q: jax.Array, log_
     return jnp.sum(0.5 * (var_ratio + mahal - 1.0) - (log_std_p - log_std_q), axis=-1)
 
 
+def prior_kl(mean: jax.Array, log_std: jax.Array, prior_mean: jax.Array, prior_log_std: jax.Array,
+             prior_log_std_min: float | None = None) -> jax.Array:
+    """KL(pi || prior) (see ``gaussian_kl``) with the prior's log-std raised to at least
+    ``prior_log_std_min`` (None: as it is). An AWR-trained prior is often near-deterministic, which makes
+    the KL, and so the regularised actor loss and critic target, very large; the floor bounds that."""
+    if prior_log_std_min is not None:
+        prior_log_std = jnp.maximum(prior_log_std, prior_log_std_min)
+    return gaussian_kl(mean, log_std, prior_mean, prior_log_std)
+
+
 @jax.jit
 def sample_actions(actor, key: jax.Array, obs: jax.Array) -> jax.Array:
     """Stochastic actions (B, A) in (-1, 1) from an actor TrainState (IQL or SAC ``state.actor``)."""

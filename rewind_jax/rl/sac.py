@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, Sequence
 
 import flax.struct
@@ -66,6 +67,9 @@ class SACConfig:
     bonus (paper §8: alpha 10 or 20); the temperature is then not used or learned."""
     backup_kl: bool = True
     """With ``kl_alpha``: subtract alpha * KL(pi || pi_prior)(s') in the critic target, as in the paper."""
+    prior_log_std_min: float | None = None
+    """With ``kl_alpha``: floor on the prior's log-std inside the KL (None = none, the paper); e.g. -2.0
+    keeps a near-deterministic AWR prior from making the KL, and the loss, huge."""
     fused_optimizer: bool = True
     """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels:
     403 vs 354 UTD-4 updates/s on an H200, bench/results/h200/sac_update*.json)."""
@@ -81,6 +85,8 @@ class SACConfig:
             ("critics_sampled", 1 <= self.critics_sampled <= self.num_critics, "in [1, num_critics]"),
             ("init_temperature", self.init_temperature > 0, "> 0"),
             ("kl_alpha", self.kl_alpha is None or self.kl_alpha >= 0, "None or >= 0"),
+            ("prior_log_std_min", self.prior_log_std_min is None or math.isfinite(self.prior_log_std_min),
+             "None or a finite number"),
         ]
         nets.check_config(self, checks)
         nets.activation_fn(self.activation)
@@ -162,7 +168,7 @@ def _critic_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState
     if cfg.kl_alpha is not None:
         if cfg.backup_kl:
             p_mean, p_log_std = state.actor.apply_fn({"params": state.prior_actor_params}, next_obs)
-            next_q = next_q - cfg.kl_alpha * nets.gaussian_kl(mean, log_std, p_mean, p_log_std)
+            next_q = next_q - cfg.kl_alpha * nets.prior_kl(mean, log_std, p_mean, p_log_std, cfg.prior_log_std_min)
     elif cfg.backup_entropy:
         next_q = next_q - state.temperature.apply_fn({"params": state.temperature.params}) * next_logp
     discount = batch["discounts"] if "discounts" in batch else cfg.gamma  # gamma^h for h-step action chunks
@@ -187,7 +193,7 @@ def _actor_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState,
         a, logp = nets.sample_tanh_gaussian(key, mean, log_std)
         q = state.critic.apply_fn({"params": state.critic.params}, obs, a).mean(axis=0)
         if cfg.kl_alpha is not None:
-            kl = nets.gaussian_kl(mean, log_std, *prior)
+            kl = nets.prior_kl(mean, log_std, *prior, cfg.prior_log_std_min)
             return (cfg.kl_alpha * kl - q).mean(), (logp, kl)
         return (temp * logp - q).mean(), (logp, jnp.zeros_like(logp))
 
