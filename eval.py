@@ -16,7 +16,6 @@ and DIR/train_demos.emb.h5 (optional: a "train" column). The raw episode files o
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import math
 import os
 import sys
@@ -27,7 +26,6 @@ import tyro
 DATA_FILES = {"eval_demos": "eval_demos.emb.h5", "eval_rollouts": "eval_rollouts.emb.h5",
               "train_demos": "train_demos.emb.h5"}
 """Embedding stores read from a `--data` folder."""
-POLICY_NOT_BUILT = "policy checkpoints come from train.py --phase offline/online, not built yet"
 METRICS_SCHEMA = "rewind-reward-eval/1"
 
 
@@ -224,29 +222,17 @@ def run_curves(a: CurvesArgs) -> dict:
 
 
 # -- policy ---------------------------------------------------------------------------------------
-def _policy_evaluator():
-    """rewind_jax.eval.policy_eval.evaluate_policy, or None while it is not built."""
-    try:
-        mod = importlib.import_module("rewind_jax.eval.policy_eval")
-    except ModuleNotFoundError as e:
-        if e.name != "rewind_jax.eval.policy_eval":
-            raise  # the module exists but one of its own imports is missing: show that
-        return None
-    return getattr(mod, "evaluate_policy", None)
-
-
 def run_policy(a: PolicyArgs) -> dict:
-    """Calls evaluate_policy(run_dir, task, episodes, *, which, seed, video, out_dir) -> JSON-able dict
-    (scalars such as success_rate / mean_length / reward_return / env_return are printed)."""
+    """Calls rewind_jax.eval.policy_eval.evaluate_policy(run_dir, task, episodes, *, which, seed, video,
+    out_dir, instruction_store) -> JSON-able dict (scalars such as success_rate / mean_length /
+    reward_return / env_return are printed)."""
     import json
 
-    evaluate_policy = _policy_evaluator()
-    if evaluate_policy is None:
-        raise EvalError(f"policy: {POLICY_NOT_BUILT} (no rewind_jax.eval.policy_eval.evaluate_policy)")
+    from rewind_jax.eval import policy_eval
     if a.episodes < 1:
         raise EvalError(f"--episodes: expected at least 1, found {a.episodes}")
     out = a.out or os.path.join(a.ckpt, "eval", a.task)
-    result = dict(evaluate_policy(a.ckpt, a.task, a.episodes, which=a.which, seed=a.seed, video=a.video,
+    result = dict(policy_eval.evaluate_policy(a.ckpt, a.task, a.episodes, which=a.which, seed=a.seed, video=a.video,
                                   out_dir=out, instruction_store=a.instruction_store))
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "metrics.json")

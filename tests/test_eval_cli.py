@@ -5,7 +5,6 @@ import math
 import os
 import subprocess
 import sys
-import types
 
 import imageio.v3 as iio
 import numpy as np
@@ -23,7 +22,6 @@ import eval as eval_cli  # noqa: E402  (the repo-root script)
 
 SYN = dict(frame_dim=8, text_dim=4, num_tasks=3, demos_per_task=2, min_length=5, max_length=12)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-POLICY_MSG = "policy checkpoints come from train.py --phase offline/online, not built yet"
 
 
 def rollouts_from(store: TrajectoryStore) -> TrajectoryStore:
@@ -167,9 +165,6 @@ def test_cli_prints_user_errors_without_traceback(setup, capsys):
     assert err.startswith("eval.py: error: --data ") and "frame_dim=6" in err and "Traceback" not in err
     assert eval_cli.cli(["reward", "--ckpt", str(setup["root"] / "nope"), "--data", setup["data"]]) == 2
     assert "no config.json" in capsys.readouterr().err
-    if eval_cli._policy_evaluator() is None:
-        assert eval_cli.cli(["policy", "--ckpt", setup["run"], "--task", "window-close"]) == 2
-        assert POLICY_MSG in capsys.readouterr().err
 
 
 def test_cli_reraises_bugs(monkeypatch):
@@ -221,13 +216,10 @@ def test_curves(tmp_path, capsys):
         eval_cli.main(["curves", "--runs", str(runs / "bad"), "--reps", "10"])
 
 
-def test_policy_not_built_then_forwarded(tmp_path, monkeypatch, capsys):
+def test_policy_forwarded(tmp_path, monkeypatch, capsys):
     argv = ["policy", "--ckpt", str(tmp_path / "o1"), "--task", "window-close", "--episodes", "3", "--video"]
     a = eval_cli.parse(argv)
     assert a == eval_cli.PolicyArgs(ckpt=str(tmp_path / "o1"), task="window-close", episodes=3, video=True)
-    if eval_cli._policy_evaluator() is None:
-        with pytest.raises(eval_cli.EvalError, match=POLICY_MSG):
-            eval_cli.main(argv)
 
     calls = []
 
@@ -235,9 +227,8 @@ def test_policy_not_built_then_forwarded(tmp_path, monkeypatch, capsys):
         calls.append((run_dir, task, episodes, which, seed, video, out_dir, instruction_store))
         return {"success_rate": 0.5, "mean_length": 120.0, "episodes": episodes}
 
-    fake = types.ModuleType("rewind_jax.eval.policy_eval")
-    fake.evaluate_policy = evaluate_policy
-    monkeypatch.setitem(sys.modules, "rewind_jax.eval.policy_eval", fake)
+    from rewind_jax.eval import policy_eval
+    monkeypatch.setattr(policy_eval, "evaluate_policy", evaluate_policy)
     res = eval_cli.main(argv)
     out = str(tmp_path / "o1" / "eval" / "window-close")
     assert calls == [(str(tmp_path / "o1"), "window-close", 3, "best", 0, True, out, None)]
