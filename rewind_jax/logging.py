@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 
 
 class MetricsLogger:
@@ -11,12 +12,20 @@ class MetricsLogger:
 
     On resume, lines logged after the restored step are dropped first, so a resumed run's log reads
     as if it had never stopped. ``backend`` is "none", "wandb" or "tensorboard".
+    In a multi-process run only process 0 writes (``primary`` defaults to that); the others' calls do
+    nothing, so the processes of one run never write the same file.
     """
 
     def __init__(self, run_dir: str, resume_step: int | None = None, backend: str = "none",
-                 config: dict | None = None):
-        os.makedirs(run_dir, exist_ok=True)
+                 config: dict | None = None, primary: bool | None = None):
+        self.primary = _is_process_zero() if primary is None else bool(primary)
         self.path = os.path.join(run_dir, "metrics.jsonl")
+        self._backend = None
+        if backend not in ("none", "wandb", "tensorboard"):
+            raise ValueError(f"log backend must be 'none', 'wandb' or 'tensorboard', got {backend!r}")
+        if not self.primary:
+            return
+        os.makedirs(run_dir, exist_ok=True)
         if resume_step is None:
             open(self.path, "w").close()
         elif os.path.exists(self.path):
@@ -31,7 +40,6 @@ class MetricsLogger:
                         keep.append(line if line.endswith("\n") else line + "\n")
             with open(self.path, "w") as f:
                 f.writelines(keep)
-        self._backend = None
         if backend == "wandb":
             try:
                 import wandb
@@ -44,10 +52,10 @@ class MetricsLogger:
             except ImportError as e:
                 raise RuntimeError("--log-backend tensorboard needs 'tensorboardX' (pip install tensorboardX)") from e
             self._backend = ("tensorboard", SummaryWriter(run_dir))
-        elif backend != "none":
-            raise ValueError(f"log backend must be 'none', 'wandb' or 'tensorboard', got {backend!r}")
 
     def log(self, step: int, metrics: dict, **extra) -> None:
+        if not self.primary:
+            return
         rec = {"step": int(step), **extra, **{k: float(v) for k, v in metrics.items()}}
         with open(self.path, "a") as f:
             f.write(json.dumps(rec) + "\n")
@@ -63,6 +71,11 @@ class MetricsLogger:
         if self._backend is not None:
             kind, obj = self._backend
             obj.finish() if kind == "wandb" else obj.close()
+
+
+def _is_process_zero() -> bool:
+    jax = sys.modules.get("jax")  # a process that never imported jax is not part of a jax.distributed run
+    return jax is None or jax.process_index() == 0
 
 
 def read_metrics(run_dir: str) -> list[dict]:
