@@ -372,12 +372,10 @@ def kl_to_prior(state: ChunkedSACState, actor_params, obs: jax.Array) -> jax.Arr
 def critic_target(state: ChunkedSACState, key: jax.Array, batch: dict) -> tuple[jax.Array, jax.Array]:
     """(target (B,), KL(s') (B,)): r + gamma (1 - d) (min of k sampled target Qs at a' ~ pi - alpha KL(s'))."""
     cfg = state.config
-    k_act, k_sub = jax.random.split(key)
     next_obs = batch["next_obs"]
-    mean, log_std = state.actor.apply_fn({"params": state.actor.params}, next_obs)
-    next_a, _ = nets.sample_tanh_gaussian(k_act, mean, log_std)
-    sub = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
-    next_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub}, next_obs, next_a).min(axis=0)
+    next_q, mean, log_std, _ = nets.sampled_target_q(
+        key, state.actor, state.target_critic_params, critic_module(cfg, cfg.critics_sampled), cfg.num_critics,
+        cfg.critics_sampled, next_obs)
     p_mean, p_log_std = state.actor.apply_fn({"params": state.prior_actor_params}, next_obs)
     kl = nets.prior_kl(mean, log_std, p_mean, p_log_std, cfg.prior_log_std_min)
     if cfg.backup_kl:

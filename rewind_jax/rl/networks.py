@@ -249,6 +249,19 @@ def cached_adam(lr: float, cosine_decay_steps: int | None = None, fused: bool = 
     return optax.flatten(tx) if fused else tx
 
 
+def sampled_target_q(key: jax.Array, actor: TrainState, target_params, sub_critic, num_members: int, k: int,
+                     next_obs: jax.Array):
+    """The bootstrap value of a SAC-style target: a' ~ pi(s') from ``actor``, then the minimum over ``k`` of
+    ``num_members`` target members (drawn without replacement) of Q'(s', a'), with ``sub_critic`` the
+    k-member ensemble module. Returns (next_q (B,), mean, log_std, log pi(a'|s'))."""
+    k_act, k_sub = jax.random.split(key)
+    mean, log_std = actor.apply_fn({"params": actor.params}, next_obs)
+    next_a, next_logp = sample_tanh_gaussian(k_act, mean, log_std)
+    sub = subsample_members(k_sub, target_params, num_members, k)
+    next_q = sub_critic.apply({"params": sub}, next_obs, next_a).min(axis=0)
+    return next_q, mean, log_std, next_logp
+
+
 def td_regression(critic: TrainState, target_params, obs, actions, td_target, tau: float, *,
                   reduce: str = "mean", rngs=None):
     """One gradient step of a critic ensemble towards ``td_target`` (B,), then the Polyak target update.

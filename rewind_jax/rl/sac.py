@@ -159,12 +159,10 @@ def create(
 
 def _critic_step(state: SACState, key: jax.Array, batch: dict) -> tuple[SACState, dict]:
     cfg = state.config
-    k_act, k_sub = jax.random.split(key)
     next_obs = batch["next_obs"]
-    mean, log_std = state.actor.apply_fn({"params": state.actor.params}, next_obs)
-    next_a, next_logp = nets.sample_tanh_gaussian(k_act, mean, log_std)
-    sub = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
-    next_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub}, next_obs, next_a).min(axis=0)
+    next_q, mean, log_std, next_logp = nets.sampled_target_q(
+        key, state.actor, state.target_critic_params, critic_module(cfg, cfg.critics_sampled), cfg.num_critics,
+        cfg.critics_sampled, next_obs)
     if cfg.kl_alpha is not None:
         if cfg.backup_kl:
             p_mean, p_log_std = state.actor.apply_fn({"params": state.prior_actor_params}, next_obs)
