@@ -43,6 +43,6 @@ want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py 
 want encoders && run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json"
 want protocol && run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
 want protocol && { mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
-  runs/paper-state/*/metrics.jsonl runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null;
-  for d in reward offline online; do cp runs/paper-state/$d/metrics.jsonl "$RES/protocol/$d.metrics.jsonl" 2>/dev/null; done; }
+  runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null;
+  for d in reward offline online/reach-wall/seed0; do cp runs/paper-state/$d/metrics.jsonl "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done; }
 exit 0

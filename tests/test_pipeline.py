@@ -4,6 +4,8 @@ import dataclasses
 import json
 import os
 
+import pytest
+
 from rewind_jax.data.clips import ClipSamplerConfig
 from rewind_jax.pipeline import PipelineConfig, run_pipeline
 from rewind_jax.reward.model import RewardModelConfig
@@ -16,7 +18,7 @@ from rewind_jax.rl.sac import SACConfig
 
 def test_pipeline_end_to_end(tmp_path):
     cfg = PipelineConfig(
-        train_tasks=("reach", "button-press"), eval_tasks=("reach-wall",), online_task="reach-wall",
+        train_tasks=("reach", "button-press"), eval_tasks=("reach-wall",), online_tasks=("reach-wall",),
         demos_per_task=2, state_width=48, workers=1,
         model=RewardModelConfig(frame_dim=48, text_dim=384, d_model=32, num_heads=2, num_layers=1, ff_dim=64,
                                 head_dim=16),
@@ -29,6 +31,8 @@ def test_pipeline_end_to_end(tmp_path):
         online=OnlineConfig(env_steps=400, warm_start_steps=100, num_envs=2, num_workers=0, eval_every=400,
                             eval_episodes=1, log_every=100, ckpt_every=400),
     )
+    with pytest.raises(ValueError, match="online_tasks and online_seeds"):
+        run_pipeline(dataclasses.replace(cfg, online_seeds=()), str(tmp_path), progress=False)
     only_data = run_pipeline(cfg, str(tmp_path), progress=False, stop_after="encode")
     assert set(only_data) == {"generate", "seconds"} and not (tmp_path / "reward").exists()
     from rewind_jax.data.store import TrajectoryStore
@@ -38,7 +42,8 @@ def test_pipeline_end_to_end(tmp_path):
     assert list(train.instr_count) == [5, 5] and list(ev.heldout_count) == [3]
     s = run_pipeline(cfg, str(tmp_path), progress=False)
     assert s["generate"]["train_demos"]["reach"]["demo"] == 2
-    assert s["online"]["env_step"] == 400 and s["online"]["updates"] > 0  # episodes end at 128 steps
+    assert s["online"]["reach-wall/seed0"]["env_step"] == 400
+    assert s["online"]["reach-wall/seed0"]["updates"] > 0  # episodes end at 128 steps
     assert s["offline"]["step"] == 100
     m = json.load(open(tmp_path / "reward" / "eval" / "metrics.json"))
     assert "eval" in json.dumps(m)
@@ -47,8 +52,15 @@ def test_pipeline_end_to_end(tmp_path):
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     assert os.path.exists(tmp_path / "online" / "curves" / "learning_curves.png")
     # the online phase read the unseen task's instruction embedding from the eval store
-    online_cfg = json.load(open(tmp_path / "online" / "config.json"))["online"]
+    online_cfg = json.load(open(tmp_path / "online" / "reach-wall" / "seed0" / "config.json"))["online"]
     assert online_cfg["instruction_store"].endswith("eval_demos.emb.h5")
     # a second call finds every stage done and only re-evaluates
     again = run_pipeline(cfg, str(tmp_path), progress=False)
-    assert "reward" not in again and "offline" not in again and "online" not in again
+    assert "reward" not in again and "offline" not in again and again["online"] == {}
+    # a second seed adds one online run from the same reward model and offline policy; the curves
+    # aggregate both runs (the IQM over tasks x seeds of the paper's Fig. 5)
+    two = run_pipeline(dataclasses.replace(cfg, online_seeds=(0, 1)), str(tmp_path), progress=False)
+    assert list(two["online"]) == ["reach-wall/seed1"] and "offline" not in two
+    assert two["online"]["reach-wall/seed1"]["env_step"] == 400
+    assert two["curves"]["aggregate"]["n_runs"] == 2
+    assert json.load(open(tmp_path / "online" / "reach-wall" / "seed1" / "config.json"))["online"]["seed"] == 1
