@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Run the benchmarks on a GPU machine (the device tool), writing JSON + logs under $RES and packing them
 # into $OUT/results.tgz (the device tool returns at most 8 files).
-# Usage: bash bench/run_gpu.sh [names...]
+# Usage: bash bench/run_gpu.sh [names...]   (once per checkout first: bash bench/device_deps.sh, then carry .whl and .gl)
 #   names: reward rvariants reward_f32 fixture metaworld encoders iql iqlgraph sac online protocol
 # Each benchmark has its own time limit so one slow piece cannot eat the others' time.
 set -u
