@@ -76,6 +76,9 @@ def main(argv=None):
                     help="profile one call of each model at the largest batch of each dtype into this folder "
                          "(JAX: kernel summary from the perfetto trace; torch: torch.profiler CUDA times)")
     ap.add_argument("--fuse-qkv", action="store_true", help="also time our model with one fused q/k/v matmul")
+    ap.add_argument("--no-cast-per-call", action="store_true",
+                    help="16-bit: skip the extra timing of float32 weights cast in every call (by default both "
+                         "that and the library's weights-cast-once path, dinov2.compute_params, are timed)")
     ap.add_argument("--attention", default="xla,cudnn",
                     help="JAX attention kernels timed for 16-bit dtypes (float32 always uses xla); "
                          "cudnn is skipped off GPUs")
@@ -87,7 +90,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     jax.config.update("jax_default_matmul_precision", "highest" if a.f32_precision == "highest" else "tensorfloat32")
-    from rewind_jax.encoders.dinov2 import Dinov2, load_dinov2
+    from rewind_jax.encoders.dinov2 import Dinov2, compute_params, load_dinov2
 
     dev = jax.devices()[0]
     record = {"device_kind": dev.device_kind, "platform": dev.platform, "cpu_count": os.cpu_count(),
@@ -136,11 +139,17 @@ def main(argv=None):
         jdt = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[dtype]
         attns = ["xla"] if dtype == "float32" else [
             k for k in a.attention.split(",") if k != "cudnn" or dev.platform == "gpu"]
-        fwds = {k: jax.jit(Dinov2(cfg, dtype=jdt, attention=k).apply) for k in attns}
+        # name -> (forward, its params): the library's path casts the matmul weights to the compute dtype
+        # once (load_frame_encoder -> dinov2.compute_params); "_castpercall" passes float32 weights
+        p_once = compute_params(params, jdt)
+        fwds = {k: (jax.jit(Dinov2(cfg, dtype=jdt, attention=k).apply), p_once) for k in attns}
         if a.fuse_qkv:
-            fwds[attns[-1] + "_fusedqkv"] = jax.jit(Dinov2(cfg, dtype=jdt, attention=attns[-1], fuse_qkv=True).apply)
+            fwds[attns[-1] + "_fusedqkv"] = (jax.jit(Dinov2(cfg, dtype=jdt, attention=attns[-1], fuse_qkv=True).apply),
+                                             p_once)
+        if dtype != "float32" and not a.no_cast_per_call:
+            fwds[attns[-1] + "_castpercall"] = (fwds[attns[-1]][0], params)
         if len(fwds) > 1:  # the kernels must compute the same embeddings
-            e = {k: np.asarray(f(params, jnp.asarray(x0, jdt))) for k, f in fwds.items()}
+            e = {k: np.asarray(f(p, jnp.asarray(x0, jdt))) for k, (f, p) in fwds.items()}
             for k in list(e)[1:]:
                 record[f"parity_{dtype}_max_abs_diff_{attns[0]}_vs_{k}"] = float(np.abs(e[attns[0]] - e[k]).max())
         tmodel = None
@@ -152,15 +161,15 @@ def main(argv=None):
         for b in batches:
             x = jax.device_put(jnp.asarray(np.random.default_rng(b).uniform(-1, 1, (b, 224, 224, 3)), jdt))
             row = {"dtype": dtype, "batch": b}
-            for k, fwd in fwds.items():
+            for k, (fwd, fparams) in fwds.items():
                 name = "jax" if k == attns[0] else f"jax_{k}"
                 try:
-                    t = _timeit(lambda: fwd(params, x), jax.block_until_ready, min_time, min_iters)
+                    t = _timeit(lambda: fwd(fparams, x), jax.block_until_ready, min_time, min_iters)
                     _fill(row, name, t, b, record, dtype, a.f32_precision, dev.device_kind)
                 except Exception as e:  # e.g. out of memory at the largest batches
                     row[f"{name}_error"] = repr(e)[:300]
                 if a.trace_dir and b == batches[-1]:
-                    path = trace_call(lambda: fwd(params, x), os.path.join(a.trace_dir, f"{name}_{dtype}_b{b}"))
+                    path = trace_call(lambda: fwd(fparams, x), os.path.join(a.trace_dir, f"{name}_{dtype}_b{b}"))
                     record.setdefault("profiles", {})[f"{name}_{dtype}_b{b}"] = (
                         kernel_summary(path, top=25) if path else {"error": "no trace written"})
             row["jax_attention"] = attns[0]

@@ -111,6 +111,25 @@ def test_frame_encoder_end_to_end(checkpoint):
     assert fe.metadata["attention"] == "xla"
 
 
+def test_compute_params_casts_once_with_identical_outputs(checkpoint):
+    """16-bit weights cast once at load give bit-identical embeddings to float32 weights cast per call."""
+    from rewind_jax.encoders.dinov2 import compute_params
+    m, d, reg, cfg, params, info = checkpoint
+    bf = jax.numpy.bfloat16
+    pc = compute_params(params, bf)
+    assert compute_params(params, jax.numpy.float32) is params
+    dtypes = {jax.tree_util.keystr(k): v.dtype for k, v in jax.tree_util.tree_leaves_with_path(pc)}
+    assert dtypes["['params']['layer_0']['fc1']['kernel']"] == bf
+    assert dtypes["['params']['layer_0']['attention']['query']['bias']"] == bf
+    assert dtypes["['params']['layer_1']['layer_scale2']"] == bf
+    assert dtypes["['params']['layer_0']['norm1']['bias']"] == np.float32  # LayerNorm stays float32
+    assert dtypes["['params']['position_embeddings']"] == np.float32
+    x = np.random.RandomState(0).uniform(-1, 1, (2, 42, 84, 3)).astype(bf)
+    for kw in ({}, {"fuse_qkv": True}, {"pooling": "patch_mean"}):
+        f = jax.jit(Dinov2(cfg, dtype=bf, **kw).apply)
+        np.testing.assert_array_equal(np.asarray(f(pc, x)), np.asarray(f(params, x)))
+
+
 def test_attention_choice():
     from rewind_jax.encoders.dinov2 import resolve_attention
     assert resolve_attention("xla", jax.numpy.bfloat16) == "xla"

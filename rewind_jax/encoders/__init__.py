@@ -140,6 +140,7 @@ def load_frame_encoder(kind: str, path_or_id: str | None = None, dtype="float32"
       facebook/dinov2-base), centre ``crop`` (no resize), ``normalization`` "release" ([-1, 1]) or
       "imagenet", ``pooling`` "cls" or "patch_mean", compute ``dtype`` "float32" or "bfloat16",
       ``attention`` "auto" (cuDNN fused attention for bfloat16 on a GPU, else einsums), "xla" or "cudnn".
+      With a 16-bit dtype the matmul weights are cast once here (dinov2.compute_params), not per call.
     kind "state": the raw-state pseudo-encoder (``state_dim`` -> ``width``, ``mode`` "pad" or "linear"
       with projection key ``jax.random.key(seed)``); path_or_id must be None.
     """
@@ -153,7 +154,7 @@ def load_frame_encoder(kind: str, path_or_id: str | None = None, dtype="float32"
             raise ValueError(f"pooling is {pooling!r}, expected 'cls' or 'patch_mean'")
         name = cfg.arch_name + ("-patchmean" if pooling == "patch_mean" else "") \
             + ("" if normalization == "release" else f"-{normalization}") + ("" if crop == 224 else f"-crop{crop}")
-        params = jax.device_put(params)
+        params = jax.device_put(_dinov2.compute_params(params, dt))  # 16-bit weights cast once, not per call
         meta = {"name": name, "kind": "dinov2", "dim": cfg.hidden_size, **info, "pooling": pooling,
                 "preprocessing": pre.describe(), "dtype": jnp.dtype(dt).name, "attention": attention,
                 "arch": cfg.arch_name,

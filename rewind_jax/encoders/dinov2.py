@@ -265,6 +265,27 @@ class Dinov2(nn.Module):
         raise ValueError(f"Dinov2.pooling is {self.pooling!r}, expected 'cls' or 'patch_mean'")
 
 
+_DENSE = ("patch_embed", "query", "key", "value", "out", "fc1", "fc2")
+
+
+def compute_params(params: dict, dtype) -> dict:
+    """``params`` with every matmul weight and bias (and the LayerScale vectors) cast to ``dtype`` once,
+    for a frozen encoder: ``Dinov2(cfg, dtype)`` casts exactly these to ``dtype`` in every call otherwise
+    (a pass over all ~86M ViT-B weights per batch), so the outputs are bit-identical. LayerNorm
+    parameters, the CLS/register tokens and the position embeddings stay float32 (they enter the
+    computation in float32). float32 returns ``params`` unchanged."""
+    if jnp.dtype(dtype) == jnp.dtype(jnp.float32):
+        return params
+
+    def cast(path, x):
+        names = [getattr(k, "key", None) for k in path]
+        parent = names[-2] if len(names) > 1 else None
+        hit = parent in _DENSE or (names[-1] or "").startswith("layer_scale")
+        return x.astype(dtype) if hit else x
+
+    return jax.tree_util.tree_map_with_path(cast, params)
+
+
 # -- checkpoint names -> params -------------------------------------------------------------------
 def _patch_kernel(w: np.ndarray) -> np.ndarray:
     # conv weight (D, C, p, p) -> Dense kernel over patches flattened as (p_row, p_col, C)
