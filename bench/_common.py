@@ -38,7 +38,6 @@ def kernel_summary(trace_path: str, top: int = 40, per: int = 1) -> dict:
     """Device-side time by kernel name from a perfetto trace: total busy time, the span from the first
     kernel's start to the last one's end (busy / span = how full the GPU stream was), the kernel count
     and the ``top`` kernels by time. ``per`` divides counts and times (e.g. steps in the traced call)."""
-    import collections
     import gzip
     import json
     with gzip.open(trace_path, "rt") as f:
@@ -49,13 +48,21 @@ def kernel_summary(trace_path: str, top: int = 40, per: int = 1) -> dict:
     ks = [e for e in events if e.get("ph") == "X" and e.get("pid") in dev and "dur" in e]
     if not ks:
         return {"error": f"no device events in {trace_path}", "processes": sorted(set(names.values()))}
-    by = collections.defaultdict(lambda: [0, 0.0])
-    for e in ks:
-        by[e["name"]][0] += 1
-        by[e["name"]][1] += e["dur"]
-    busy = sum(e["dur"] for e in ks)
     span = max(e["ts"] + e["dur"] for e in ks) - min(e["ts"] for e in ks)
+    out = summarise_kernels([(e["name"], e["dur"]) for e in ks], top, per)
+    return {**out, "span_us": span / per, "busy_fraction": out["busy_us"] * per / span if span else None}
+
+
+def summarise_kernels(kernels, top: int = 40, per: int = 1) -> dict:
+    """(name, duration in us) pairs -> kernel count, total busy time and the ``top`` names by time (count,
+    us and share of the busy time each), all divided by ``per``."""
+    import collections
+    by = collections.defaultdict(lambda: [0, 0.0])
+    for name, dur in kernels:
+        by[name][0] += 1
+        by[name][1] += dur
+    busy = sum(d for _, d in by.values())
     rows = sorted(by.items(), key=lambda kv: -kv[1][1])
-    return {"per": per, "kernels": len(ks) / per, "busy_us": busy / per, "span_us": span / per,
-            "busy_fraction": busy / span if span else None,
-            "top": [{"name": n[:160], "count": c / per, "us": d / per, "share": d / busy} for n, (c, d) in rows[:top]]}
+    return {"per": per, "kernels": sum(c for c, _ in by.values()) / per, "busy_us": busy / per,
+            "top": [{"name": n[:160], "count": c / per, "us": d / per, "share": d / busy if busy else None}
+                    for n, (c, d) in rows[:top]]}

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import kernel_summary, trace_call  # noqa: E402
+from _common import kernel_summary, summarise_kernels, trace_call  # noqa: E402
 
 # dense peak FLOP/s by device kind and precision (NVIDIA datasheets, SXM parts, no sparsity)
 PEAKS = {
@@ -203,22 +203,15 @@ def main(argv=None):
 
 
 def _torch_profile(torch, model, tx, sync, top: int = 25) -> dict:
-    """CUDA kernel times of one forward under torch.profiler (same fields as _common.kernel_summary)."""
+    """CUDA kernel times of one forward under torch.profiler (_common.summarise_kernels)."""
     from torch.profiler import ProfilerActivity, profile
     with torch.inference_mode():
         sync(model(pixel_values=tx))
         with profile(activities=[ProfilerActivity.CUDA]) as prof:
             sync(model(pixel_values=tx))
-    ev = [e for e in prof.events() if getattr(e, "device_type", None) == torch.autograd.DeviceType.CUDA]
-    by: dict = {}
-    for e in ev:
-        c, d = by.get(e.name, (0, 0.0))
-        by[e.name] = (c + 1, d + e.device_time_total)
-    busy = sum(d for _, d in by.values())
-    rows = sorted(by.items(), key=lambda kv: -kv[1][1])
-    return {"kernels": len(ev), "busy_us": busy,
-            "top": [{"name": n[:160], "count": c, "us": d, "share": d / busy if busy else None}
-                    for n, (c, d) in rows[:top]]}
+    cuda = torch.autograd.DeviceType.CUDA
+    return summarise_kernels([(e.name, e.device_time_total) for e in prof.events()
+                              if getattr(e, "device_type", None) == cuda], top)
 
 
 def _fill(row, name, t, b, record, dtype, f32, kind):
