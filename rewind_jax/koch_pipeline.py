@@ -334,9 +334,10 @@ def label_demos(params, model_cfg, stores: dict, label: LabelConfig, n: int) -> 
     rewards = np.mean([per_view[v]["rewards"] for v in views], axis=0).astype(np.float32)
     s0 = subs[views[0]]
     row = s0.offsets[base["traj"]].astype(np.int64) + base["t"]  # frame row of each transition's s
+    text = s0.instructions[base["instruction"]].astype(np.float32)
 
     def parts(rows):  # (R, text | views | proprio) in one gather per part
-        return np.concatenate([s0.instructions[base["instruction"]].astype(np.float32)] +
+        return np.concatenate([text] +
                               [subs[v].frames[rows].astype(np.float32) for v in views] +
                               [to_unit(s0.proprio[rows])], axis=1)
 
