@@ -15,6 +15,20 @@ def device_info() -> dict:
             "cpu_count": os.cpu_count(), "jax": jax.__version__, "python": platform.python_version()}
 
 
+# named XLA compiler-option sets a benchmark can time a variant with (passed per compile through
+# jit(...).lower(...).compile(options), so they change only that computation, unlike process-wide XLA_FLAGS)
+XLA_OPTIONS = {"notriton": {"xla_gpu_enable_triton_gemm": False},
+               "cublaslt": {"xla_gpu_enable_cublaslt": True}}
+
+
+def xla_options(names) -> dict | None:
+    """The merged compiler options of the named sets (unknown names are ignored), or None if empty."""
+    opts = {}
+    for n in names:
+        opts.update(XLA_OPTIONS.get(n, {}))
+    return opts or None
+
+
 def write_result(result: dict, out: str) -> None:
     """Write the benchmark's JSON to ``out`` (folders created) and print it."""
     import json

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import kernel_summary, summarise_kernels, trace_call  # noqa: E402
+from _common import XLA_OPTIONS, kernel_summary, summarise_kernels, trace_call, xla_options  # noqa: E402
 
 # dense peak FLOP/s by device kind and precision (NVIDIA datasheets, SXM parts, no sparsity)
 PEAKS = {
@@ -76,6 +76,8 @@ def main(argv=None):
                     help="profile one call of each model at the largest batch of each dtype into this folder "
                          "(JAX: kernel summary from the perfetto trace; torch: torch.profiler CUDA times)")
     ap.add_argument("--fuse-qkv", action="store_true", help="also time our model with one fused q/k/v matmul")
+    ap.add_argument("--xla-options", default="",
+                    help=f"also time our model compiled with these comma-listed XLA option sets {sorted(XLA_OPTIONS)}")
     ap.add_argument("--no-cast-per-call", action="store_true",
                     help="16-bit: skip the extra timing of float32 weights cast in every call (by default both "
                          "that and the library's weights-cast-once path, dinov2.compute_params, are timed)")
@@ -146,6 +148,11 @@ def main(argv=None):
         if a.fuse_qkv:
             fwds[attns[-1] + "_fusedqkv"] = (jax.jit(Dinov2(cfg, dtype=jdt, attention=attns[-1], fuse_qkv=True).apply),
                                              p_once)
+        for opt in [o for o in a.xla_options.split(",") if o]:
+            if opt not in XLA_OPTIONS:
+                raise SystemExit(f"--xla-options: {opt!r} is not one of {sorted(XLA_OPTIONS)}")
+            fwds[f"{attns[-1]}_{opt}"] = (_compiled_with(Dinov2(cfg, dtype=jdt, attention=attns[-1]).apply,
+                                                         xla_options([opt])), p_once)
         if dtype != "float32" and not a.no_cast_per_call:
             fwds[attns[-1] + "_castpercall"] = (fwds[attns[-1]][0], params)
         if len(fwds) > 1:  # the kernels must compute the same embeddings
@@ -200,6 +207,18 @@ def main(argv=None):
     save()
     print(f"wrote {a.out}")
     return record
+
+
+def _compiled_with(fn, options):
+    """fn jitted and compiled with XLA ``options``, once per input shape."""
+    import jax
+    cache = {}
+
+    def call(p, x):
+        if x.shape not in cache:
+            cache[x.shape] = jax.jit(fn).lower(p, x).compile(options)
+        return cache[x.shape](p, x)
+    return call
 
 
 def _torch_profile(torch, model, tx, sync, top: int = 25) -> dict:

@@ -13,6 +13,8 @@ Variants (join with '+'):
   drop16        dropout masks from 16-bit random bits instead of 32-bit uniforms
   fusedopt      the optimizer over one flat vector (optax.flatten) instead of per leaf
   hashdrop      RewardTrainConfig(dropout_rng='hash'): counter-hash dropout masks, nothing materialised
+  notriton      XLA compiler option xla_gpu_enable_triton_gemm=false (every dot on cuBLAS)
+  cublaslt      XLA compiler option xla_gpu_enable_cublaslt=true (bias/activation epilogues in the gemm)
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
-from _common import device_info, kernel_summary, trace_call, write_result
+from _common import XLA_OPTIONS, device_info, kernel_summary, trace_call, write_result, xla_options
 
 import rewind_jax.reward.model as model_mod
 import rewind_jax.reward.trainer as trainer_mod
@@ -130,7 +132,7 @@ class _Dropout16(nn.Module):
 @contextlib.contextmanager
 def patched(variant: str):
     parts = set(variant.split("+")) - {"base"}
-    unknown = parts - {"nodrop", "attn_nodrop", "headmajor", "elementwise", "cudnn_nodrop", "drop16", "fusedopt", "hashdrop"}
+    unknown = parts - {"nodrop", "attn_nodrop", "headmajor", "elementwise", "cudnn_nodrop", "drop16", "fusedopt", "hashdrop"} - set(XLA_OPTIONS)
     if unknown:
         raise SystemExit(f"--variants: unknown {sorted(unknown)} in {variant!r}")
     no_drop = "attn_nodrop" in parts
@@ -177,8 +179,12 @@ def run_variant(variant, args, target, trace_dir):
             return jax.lax.scan(body, s, None, length=args.spc)
 
         t = time.perf_counter()
-        compiled = jax.jit(step_only, donate_argnums=(0,)).lower(state, batch).compile()
+        compiled = jax.jit(step_only, donate_argnums=(0,)).lower(state, batch).compile(xla_options(variant.split("+")))
         compile_s = time.perf_counter() - t
+    if args.hlo_dir:  # the optimised HLO: maps the profile's fusion names to the ops they hold
+        os.makedirs(args.hlo_dir, exist_ok=True)
+        with open(os.path.join(args.hlo_dir, f"{variant}.hlo.txt"), "w") as f:
+            f.write(compiled.as_text())
     holder = {"s": state}
 
     def call():
@@ -213,6 +219,7 @@ def main():
     ap.add_argument("--variants", default="base,nodrop,attn_nodrop,headmajor,elementwise,cudnn_nodrop,drop16,fusedopt")
     ap.add_argument("--trace", default=None, help="profile these comma-listed variants into --trace-dir")
     ap.add_argument("--trace-dir", default="bench/out/reward_trace")
+    ap.add_argument("--hlo-dir", default=None, help="write each variant's optimised HLO text here")
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--spc", type=int, default=10, help="steps per compiled call")
     ap.add_argument("--reps", type=int, default=5)

@@ -32,7 +32,7 @@ trap pack EXIT
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
 want fixture && run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt"
 want reward && run reward_train ${REWARD_LIMIT:-110} python3 bench/reward_train.py ${REWARD_ARGS:-} --out "$RES/reward_train.json"
-want rvariants && run reward_variants ${RVARIANTS_LIMIT:-220} python3 bench/reward_variants.py --variants "${RVARIANTS:-base,nodrop,hashdrop,hashdrop+fusedopt}" --trace base --trace-dir "$RES/rtrace" --out "$RES/reward_variants.json"
+want rvariants && run reward_variants ${RVARIANTS_LIMIT:-220} python3 bench/reward_variants.py --variants "${RVARIANTS:-base,nodrop,hashdrop,hashdrop+fusedopt}" --trace ${RVARIANTS_TRACE:-base} --trace-dir "$RES/rtrace" --hlo-dir "$RES/rhlo" --out "$RES/reward_variants.json"
 want reward_f32 && run reward_train_f32 110 python3 bench/reward_train.py --dtype float32 --out "$RES/reward_train_f32.json"
 want iql && run iql ${IQL_LIMIT:-130} python3 bench/iql.py --calls 3 ${IQL_ARGS:-} --variants ${IQL_VARIANTS:-base,fused,unroll4,fused+unroll4} --trace-dir "$RES/iqltrace" --out "$RES/iql.json"
 want sac && run sac_update 45 python3 bench/sac_update.py --no-fused --out "$RES/sac_update.json"

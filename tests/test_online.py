@@ -216,3 +216,36 @@ def test_instruction_store_gives_the_text_encoders_embedding(tmp_path):
         online.instruction_embedding("reach-wall", "open the window", store=path)
     with pytest.raises(ValueError, match="made by text encoder"):
         online.instruction_embedding("reach-wall", store=path, trained_on="minilm-l12-meanpool")
+
+
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_batched_episode_finish_equals_sequential_finishes(runs, chunk):
+    """The loop labels all envs that ended at one step in one call (_finish_episodes, K padded to a power of
+    2): same replay rows, in the same order, as one _finish_episode per env, for mixed lengths/successes."""
+    params, model_cfg, _ = load_reward_checkpoint(runs["r"], "best")
+    rng = np.random.default_rng(3)
+    n = 5
+    ep = online.empty_episodes(n, H, W, O, A)
+    ep = ep.replace(frames=jnp.asarray(rng.normal(size=ep.frames.shape), jnp.float32),
+                    obs=jnp.asarray(rng.normal(size=ep.obs.shape), jnp.float32),
+                    actions=jnp.asarray(rng.uniform(-1, 1, ep.actions.shape), jnp.float32),
+                    env_rewards=jnp.asarray(rng.normal(size=ep.env_rewards.shape), jnp.float32))
+    text = jnp.asarray(rng.normal(size=E), jnp.float32)
+    idx, lengths, succ = np.array([4, 0, 2]), np.array([H, 7, 13]), np.array([False, True, True])
+    act_w = chunk * A
+    kw = dict(model_cfg=model_cfg, source="rewind", bonus=10.0, chunk=chunk, gamma=0.9)
+    seq = rb.create(256, O, act_w, discounts=chunk > 1)
+    seq_r = []
+    for i, L, s in zip(idx, lengths, succ):
+        seq, r = online._finish_episode_jit(seq, ep, int(i), int(L), bool(s), text, params, **kw)
+        seq_r.append(np.asarray(r))
+    pad = lambda a, v=0: np.concatenate([a, np.full(1, v, a.dtype)])  # noqa: E731  (K = 4: one padding entry)
+    bat, bat_r = online._finish_episodes_jit(rb.create(256, O, act_w, discounts=chunk > 1), ep,
+                                             jnp.asarray(pad(idx)), jnp.asarray(pad(lengths, H)),
+                                             jnp.asarray(pad(succ, True)), jnp.int32(3), text, params, **kw)
+    assert int(bat.size) == int(seq.size) == lengths.sum() and int(bat.ptr) == int(seq.ptr)
+    np.testing.assert_allclose(np.asarray(bat_r)[:3], np.stack(seq_r), rtol=1e-5, atol=1e-6)
+    for k in rb._keys(seq) + ("success",):
+        np.testing.assert_allclose(np.asarray(getattr(bat, k)), np.asarray(getattr(seq, k)), rtol=1e-5, atol=1e-6,
+                                   err_msg=k)
+    assert float(np.abs(np.asarray(bat.rewards)[lengths.sum():]).sum()) == 0.0  # the padding inserted nothing

@@ -289,18 +289,40 @@ def label_episode(reward_params, model_cfg, frames: jax.Array, length, text: jax
     ``bonus`` on the last step when ``success``. 'sparse': the bonus alone. 'env': env_rewards.
     Entries t >= length are 0.
     """
-    h = env_rewards.shape[0]
-    t = jnp.arange(h)
-    valid = t < length
-    last = success & (t == length - 1)
+    return label_episodes(reward_params, model_cfg, frames[None], jnp.reshape(length, (1,)), text,
+                          env_rewards[None], jnp.reshape(success, (1,)), source=source, bonus=bonus)[0]
+
+
+def label_episodes(reward_params, model_cfg, frames: jax.Array, lengths: jax.Array, text: jax.Array,
+                   env_rewards: jax.Array, success: jax.Array, *, source: str, bonus: float,
+                   chunk: int = 256) -> jax.Array:
+    """label_episode for K episodes at once: frames (K, H+1, D), lengths (K,), env_rewards (K, H),
+    success (K,) bool, one instruction text (E,) -> rewards (K, H); the prefixes of all K episodes go
+    through one prefix_rewards call (``chunk`` clips per model call)."""
+    k, h = env_rewards.shape
+    t = jnp.arange(h)[None, :]
+    lengths = jnp.asarray(lengths)
+    valid = t < lengths[:, None]
+    last = success[:, None] & (t == lengths[:, None] - 1)
     if source == "env":
         return jnp.where(valid, env_rewards, 0.0)
-    r = jnp.zeros((h,), jnp.float32)
+    r = jnp.zeros((k, h), jnp.float32)
     if source == "rewind":
         from rewind_jax.reward.model import prefix_rewards
-        pr = prefix_rewards(reward_params, frames[None], jnp.reshape(length + 1, (1,)), text[None], cfg=model_cfg)
-        r = jnp.where(valid, pr[0, 1:], 0.0)
+        pr = prefix_rewards(reward_params, frames, lengths + 1, jnp.broadcast_to(text, (k,) + text.shape),
+                            cfg=model_cfg, chunk=chunk)
+        r = jnp.where(valid, pr[:, 1:], 0.0)
     return r + jnp.where(last, bonus, 0.0)
+
+
+def _episode_transitions(ep: EpisodeBuffers, i, rewards, length, success, chunk: int, gamma: float) -> dict:
+    """Env i's episode as replay rows (padded to the horizon H) given its rewards (H,)."""
+    h = ep.actions.shape[1]
+    if chunk > 1:
+        return chunking.chunk_transitions(ep.obs[i], ep.actions[i], rewards, length, success, chunk, gamma, xp=jnp)
+    dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
+    return {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards, "next_obs": ep.obs[i, 1:],
+            "dones": dones}
 
 
 def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, success, text, reward_params, *,
@@ -310,16 +332,28 @@ def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, succ
     ``chunk`` > 1: the per-step rewards become chunk-level rows (chunking.chunk_transitions, discount
     ``gamma``), one per step, with the executed actions of the chunk starting there.
     """
-    h = ep.actions.shape[1]
     rewards = label_episode(reward_params, model_cfg, ep.frames[i], length, text, ep.env_rewards[i], success,
                             source=source, bonus=bonus)
-    if chunk > 1:
-        tr = chunking.chunk_transitions(ep.obs[i], ep.actions[i], rewards, length, success, chunk, gamma, xp=jnp)
-    else:
-        dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
-        tr = {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards, "next_obs": ep.obs[i, 1:],
-              "dones": dones}
+    tr = _episode_transitions(ep, i, rewards, length, success, chunk, gamma)
     return rb.insert(replay, tr, length, success.astype(jnp.float32)), rewards
+
+
+def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, successes, count, text,
+                     reward_params, *, model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99,
+                     label_chunk: int = 512):
+    """_finish_episode for the first ``count`` of K ended envs ``idx`` (K,) with ``lengths``, ``successes``
+    (K,), in one call: one batched labelling pass, then the episodes inserted in order (the same replay
+    contents as K sequential _finish_episode calls). Entries k >= count are padding and insert nothing.
+    -> (replay, rewards (K, H))."""
+    rewards = label_episodes(reward_params, model_cfg, ep.frames[idx], lengths, text, ep.env_rewards[idx],
+                             successes, source=source, bonus=bonus, chunk=label_chunk)
+
+    def body(k, buf):
+        tr = _episode_transitions(ep, idx[k], rewards[k], lengths[k], successes[k], chunk, gamma)
+        n_rows = jnp.where(k < count, lengths[k], 0)
+        return rb.insert(buf, tr, n_rows, successes[k].astype(jnp.float32))
+
+    return jax.lax.fori_loop(0, idx.shape[0], body, replay), rewards
 
 
 def sample_rows(replay: rb.ReplayBuffer, offline, key, n: int, *, offline_ratio: float = 0.0,
@@ -351,6 +385,8 @@ _train_n_jit = jax.jit(_train_n, static_argnames=("n", "batch", "offline_ratio",
                        donate_argnums=0)
 _finish_episode_jit = jax.jit(_finish_episode, static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma"),
                               donate_argnums=0)
+_finish_episodes_jit = jax.jit(_finish_episodes, donate_argnums=0,
+                               static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "label_chunk"))
 
 
 # -- action-chunk execution -----------------------------------------------------------------------
@@ -597,7 +633,7 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
         offline = {k: jnp.asarray(arrays[k], jnp.float32) for k in keys_off}
 
     text_j = jnp.asarray(text)
-    finish = functools.partial(_finish_episode_jit, model_cfg=model_cfg, source=cfg.reward_source,
+    finish = functools.partial(_finish_episodes_jit, model_cfg=model_cfg, source=cfg.reward_source,
                                bonus=float(cfg.success_bonus), chunk=chunk, gamma=float(sac_cfg.gamma))
     train_n = functools.partial(_train_n_jit, batch=batch, offline_ratio=float(cfg.offline_ratio),
                                 batch_mix=cfg.batch_mix, fractions=cfg.batch_mix_fractions)
@@ -695,9 +731,14 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
                                              jnp.asarray(r_env), emb_all[:n], pobs_all[:n])
             t_ep += 1
             loop["env_return"] += r_env
+            if idx.size:  # every ended episode labelled and inserted by one call (K padded to a power of 2)
+                k = _bucket(idx.size)
+                pad = lambda a: np.concatenate([a, np.zeros(k - idx.size, a.dtype)])  # noqa: E731
+                state["replay"], _ = finish(state["replay"], state["episodes"], jnp.asarray(pad(idx.astype(np.int32))),
+                                            jnp.asarray(pad(t_ep[idx].astype(np.int32))),
+                                            jnp.asarray(pad(np.asarray(term)[idx].astype(bool))),
+                                            jnp.int32(idx.size), text_j, reward_params)
             for j, i in enumerate(idx):
-                state["replay"], _ = finish(state["replay"], state["episodes"], int(i), int(t_ep[i]),
-                                            bool(term[i]), text_j, reward_params)
                 loop["inserted"] += int(t_ep[i])
                 loop["episodes"] += 1
                 loop["successes"] += int(term[i])
