@@ -13,6 +13,7 @@ Variants (join with '+'):
   drop16        dropout masks from 16-bit random bits instead of 32-bit uniforms
   fusedopt      the optimizer over one flat vector (optax.flatten) instead of per leaf
   hashdrop      RewardTrainConfig(dropout_rng='hash'): counter-hash dropout masks, nothing materialised
+  qkv3          q, k and v from three (d, d) projections instead of one (d, 3d) (no gradient concatenation)
   notriton      XLA compiler option xla_gpu_enable_triton_gemm=false (every dot on cuBLAS)
   cublaslt      XLA compiler option xla_gpu_enable_cublaslt=true (bias/activation epilogues in the gemm)
 """
@@ -51,6 +52,7 @@ class _HeadMajorAttention(nn.Module):
     num_heads: int
     dropout: float
     dtype: jnp.dtype = jnp.float32
+    dropout_impl: str = "jax"
     no_drop: bool = False
 
     @nn.compact
@@ -66,7 +68,7 @@ class _HeadMajorAttention(nn.Module):
         logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
         w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dt)
         if not self.no_drop:
-            w = nn.Dropout(self.dropout)(w, deterministic=deterministic)
+            w = model_mod._dropout(self, nn.Dropout(self.dropout), w, self.dropout, deterministic, self.dropout_impl)
         out = jnp.einsum("bhqk,bhke->bhqe", w, v)
         w_out = self.param("out_kernel", nn.initializers.lecun_normal(), (h, hd, d))
         b_out = self.param("out_bias", nn.initializers.zeros, (d,))
@@ -79,7 +81,8 @@ class _Attention(nn.Module):
     num_heads: int
     dropout: float
     dtype: jnp.dtype = jnp.float32
-    mode: str = "einsum"  # einsum | elementwise | cudnn
+    dropout_impl: str = "jax"
+    mode: str = "einsum"  # einsum | elementwise | cudnn | qkv3
     no_drop: bool = False
 
     @nn.compact
@@ -87,9 +90,13 @@ class _Attention(nn.Module):
         b, n, _ = x.shape
         hd = self.d_model // self.num_heads
         dt = self.dtype
-        qkv = nn.Dense(3 * self.d_model, dtype=dt, name="in_proj")(x)
-        q, k, v = jnp.split(qkv.reshape(b, n, 3, self.num_heads, hd), 3, axis=2)
-        q, k, v = (t[:, :, 0] for t in (q, k, v))  # (b, n, h, hd)
+        if self.mode == "qkv3":  # three projections: no (dq, dk, dv) concatenation in the backward pass
+            q, k, v = (nn.Dense(self.d_model, dtype=dt, name=f"{t}_proj")(x).reshape(b, n, self.num_heads, hd)
+                       for t in "qkv")
+        else:
+            qkv = nn.Dense(3 * self.d_model, dtype=dt, name="in_proj")(x)
+            q, k, v = jnp.split(qkv.reshape(b, n, 3, self.num_heads, hd), 3, axis=2)
+            q, k, v = (t[:, :, 0] for t in (q, k, v))  # (b, n, h, hd)
         if self.mode == "cudnn":
             out = jax.nn.dot_product_attention(q, k, v, is_causal=True, implementation="cudnn")
         else:
@@ -101,7 +108,7 @@ class _Attention(nn.Module):
             logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
             w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(dt)
             if not self.no_drop:
-                w = nn.Dropout(self.dropout)(w, deterministic=deterministic)
+                w = model_mod._dropout(self, nn.Dropout(self.dropout), w, self.dropout, deterministic, self.dropout_impl)
             if self.mode == "elementwise":
                 wt = jnp.moveaxis(w, 1, 3)  # (b, q, k, h)
                 out = jnp.sum(wt[..., None].astype(jnp.float32) * v[:, None].astype(jnp.float32), 2).astype(dt)
@@ -132,14 +139,15 @@ class _Dropout16(nn.Module):
 @contextlib.contextmanager
 def patched(variant: str):
     parts = set(variant.split("+")) - {"base"}
-    unknown = parts - {"nodrop", "attn_nodrop", "headmajor", "elementwise", "cudnn_nodrop", "drop16", "fusedopt", "hashdrop"} - set(XLA_OPTIONS)
+    unknown = parts - {"nodrop", "attn_nodrop", "headmajor", "elementwise", "cudnn_nodrop", "drop16", "fusedopt", "hashdrop", "qkv3"} - set(XLA_OPTIONS)
     if unknown:
         raise SystemExit(f"--variants: unknown {sorted(unknown)} in {variant!r}")
     no_drop = "attn_nodrop" in parts
     if "headmajor" in parts:
         attn = lambda *a, name=None, **k: _HeadMajorAttention(*a, no_drop=no_drop, name=name, **k)  # noqa: E731
-    elif parts & {"elementwise", "cudnn_nodrop"} or no_drop:
-        mode = "elementwise" if "elementwise" in parts else "cudnn" if "cudnn_nodrop" in parts else "einsum"
+    elif parts & {"elementwise", "cudnn_nodrop", "qkv3"} or no_drop:
+        mode = ("elementwise" if "elementwise" in parts else "cudnn" if "cudnn_nodrop" in parts
+                else "qkv3" if "qkv3" in parts else "einsum")
         attn = lambda *a, name=None, **k: _Attention(*a, mode=mode, no_drop=no_drop or mode == "cudnn", name=name, **k)  # noqa: E731
     else:
         attn = _ORIG_ATTN
