@@ -116,10 +116,13 @@ def main(argv=None) -> dict:
     t_start = time.perf_counter()
     print(f"[online bench] setup done in {t_start - t_setup:.0f}s; warm-up {132 * n_envs} env steps, then {steps}",
           file=sys.stderr, flush=True)
+    # one replay capacity for both phases: a buffer of another shape would recompile every jitted piece
+    # that takes it (the SAC updates, the episode-end labelling) inside the measured phase
+    capacity = max(132 * n_envs, steps, 1024)
     for phase, total in (("warmup", 132 * n_envs), ("measure", steps)):  # warm-up compiles every piece
         cfg = OnlineConfig(task="reach-wall", env_steps=total, warm_start_steps=0, num_envs=n_envs,
                            num_workers=a.num_workers, eval_episodes=0, log_every=total, ckpt_every=10 * total,
-                           replay_capacity=max(total, 1024), frame_encoder=a.frame_encoder,
+                           replay_capacity=capacity, frame_encoder=a.frame_encoder,
                            frame_encoder_path=path, frame_encoder_dtype=a.dtype, sync_timing=a.sync_timing,
                            instruction_store=instr_store)
         t0 = time.perf_counter()
