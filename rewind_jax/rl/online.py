@@ -315,43 +315,41 @@ def label_episodes(reward_params, model_cfg, frames: jax.Array, lengths: jax.Arr
     return r + jnp.where(last, bonus, 0.0)
 
 
-def _episode_transitions(ep: EpisodeBuffers, i, rewards, length, success, chunk: int, gamma: float) -> dict:
-    """Env i's episode as replay rows (padded to the horizon H) given its rewards (H,)."""
-    h = ep.actions.shape[1]
-    if chunk > 1:
-        return chunking.chunk_transitions(ep.obs[i], ep.actions[i], rewards, length, success, chunk, gamma, xp=jnp)
-    dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
-    return {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards, "next_obs": ep.obs[i, 1:],
-            "dones": dones}
-
-
 def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, success, text, reward_params, *,
                     model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99):
     """Label env i's ended episode and insert its ``length`` transitions -> (replay, rewards (H,)).
 
     ``chunk`` > 1: the per-step rewards become chunk-level rows (chunking.chunk_transitions, discount
     ``gamma``), one per step, with the executed actions of the chunk starting there.
+    The one-episode case of _finish_episodes.
     """
-    rewards = label_episode(reward_params, model_cfg, ep.frames[i], length, text, ep.env_rewards[i], success,
-                            source=source, bonus=bonus)
-    tr = _episode_transitions(ep, i, rewards, length, success, chunk, gamma)
-    return rb.insert(replay, tr, length, success.astype(jnp.float32)), rewards
+    one = lambda x: jnp.reshape(jnp.asarray(x), (1,))  # noqa: E731
+    replay, rewards = _finish_episodes(replay, ep, one(i), one(length), one(success), 1, text, reward_params,
+                                       model_cfg=model_cfg, source=source, bonus=bonus, chunk=chunk, gamma=gamma)
+    return replay, rewards[0]
 
 
 def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, successes, count, text,
                      reward_params, *, model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99,
                      label_chunk: int = 512):
     """_finish_episode for the first ``count`` of K ended envs ``idx`` (K,) with ``lengths``, ``successes``
-    (K,), in one call: one batched labelling pass, then the episodes inserted in order (the same replay
-    contents as K sequential _finish_episode calls). Entries k >= count are padding and insert nothing.
+    (K,) bool, in one call: one batched labelling pass, then the episodes inserted in the order of ``idx``
+    (the replay contents of one call per episode). Entries k >= count are padding and insert nothing.
     -> (replay, rewards (K, H))."""
     rewards = label_episodes(reward_params, model_cfg, ep.frames[idx], lengths, text, ep.env_rewards[idx],
                              successes, source=source, bonus=bonus, chunk=label_chunk)
+    h = ep.actions.shape[1]
 
     def body(k, buf):
-        tr = _episode_transitions(ep, idx[k], rewards[k], lengths[k], successes[k], chunk, gamma)
-        n_rows = jnp.where(k < count, lengths[k], 0)
-        return rb.insert(buf, tr, n_rows, successes[k].astype(jnp.float32))
+        i, length, success = idx[k], lengths[k], successes[k]
+        if chunk > 1:
+            tr = chunking.chunk_transitions(ep.obs[i], ep.actions[i], rewards[k], length, success, chunk, gamma,
+                                            xp=jnp)
+        else:
+            dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
+            tr = {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards[k],
+                  "next_obs": ep.obs[i, 1:], "dones": dones}
+        return rb.insert(buf, tr, jnp.where(k < count, length, 0), success.astype(jnp.float32))
 
     return jax.lax.fori_loop(0, idx.shape[0], body, replay), rewards
 
@@ -738,7 +736,7 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
                                             jnp.asarray(pad(t_ep[idx].astype(np.int32))),
                                             jnp.asarray(pad(np.asarray(term)[idx].astype(bool))),
                                             jnp.int32(idx.size), text_j, reward_params)
-            for j, i in enumerate(idx):
+            for i in idx:
                 loop["inserted"] += int(t_ep[i])
                 loop["episodes"] += 1
                 loop["successes"] += int(term[i])
