@@ -2,7 +2,7 @@
 # Run the benchmarks on a GPU machine (the device tool), writing JSON + logs under $RES and packing them
 # into $OUT/results.tgz (the device tool returns at most 8 files).
 # Usage: bash bench/run_gpu.sh [names...]   (once per checkout first: bash bench/device_deps.sh, then carry .whl and .gl)
-#   names: reward rvariants reward_f32 fixture metaworld encoders iql iqlgraph sac online protocol
+#   names (run in the order given): fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol
 # Each benchmark has its own time limit so one slow piece cannot eat the others' time.
 set -u
 OUT=${OUT:-bench/out}
@@ -17,8 +17,8 @@ if [ -d .whl ]; then
     && export PYTHONPATH=/tmp/site:${PYTHONPATH:-}
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$RES/nvidia-smi.csv" 2>&1
-WANT="${*:-reward fixture metaworld encoders iql iqlgraph sac online}"
-want() { [[ " $WANT " == *" $1 "* ]]; }
+WANT="${*:-fixture reward iql sac metaworld online iqlgraph encoders}"
+NAMES="fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol"
 DEADLINE=${DEADLINE:-100000}  # seconds from the start: every run is cut to end 15 s before it
 run() {
   local name=$1 limit=$2; shift 2; local t0=$SECONDS
@@ -30,19 +30,26 @@ run() {
 pack() { find "$RES" -name '*.xplane.pb' -delete; tar -czf "$OUT/results.tgz" -C "$RES" . ; }
 trap pack EXIT
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
-want fixture && run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt"
-want reward && run reward_train ${REWARD_LIMIT:-110} python3 bench/reward_train.py ${REWARD_ARGS:-} --out "$RES/reward_train.json"
-want rvariants && run reward_variants ${RVARIANTS_LIMIT:-220} python3 bench/reward_variants.py --variants "${RVARIANTS:-base,nodrop,hashdrop,hashdrop+fusedopt}" --trace ${RVARIANTS_TRACE:-base} --trace-dir "$RES/rtrace" --hlo-dir "$RES/rhlo" --out "$RES/reward_variants.json"
-want reward_f32 && run reward_train_f32 110 python3 bench/reward_train.py --dtype float32 --out "$RES/reward_train_f32.json"
-want iql && run iql ${IQL_LIMIT:-130} python3 bench/iql.py --calls 3 ${IQL_ARGS:-} --variants ${IQL_VARIANTS:-base,fused,unroll4,fused+unroll4} --trace-dir "$RES/iqltrace" --out "$RES/iql.json"
-want sac && run sac_update 45 python3 bench/sac_update.py --no-fused --out "$RES/sac_update.json"
-want sac && run sac_update_fused 45 python3 bench/sac_update.py --out "$RES/sac_update_fused.json"
-want metaworld && run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json"
-want online && run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:---dtype bfloat16 --steps 4096} --out "$RES/online.json"
-want iqlgraph && run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json"
-want encoders && run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json"
-want protocol && run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
-want protocol && { mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
-  runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null;
-  for d in reward offline online/reach-wall/seed0; do cp runs/paper-state/$d/metrics.jsonl "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done; }
+run_named() {  # one benchmark by name
+  case $1 in
+  fixture) run fixture 45 python3 tests/fixtures/make_device_checkpoint.py "$RES/device_ckpt" ;;
+  reward) run reward_train ${REWARD_LIMIT:-110} python3 bench/reward_train.py ${REWARD_ARGS:-} --out "$RES/reward_train.json" ;;
+  rvariants) run reward_variants ${RVARIANTS_LIMIT:-220} python3 bench/reward_variants.py --variants "${RVARIANTS:-base,nodrop,hashdrop,hashdrop+fusedopt}" --trace ${RVARIANTS_TRACE:-base} --trace-dir "$RES/rtrace" --hlo-dir "$RES/rhlo" --out "$RES/reward_variants.json" ;;
+  reward_f32) run reward_train_f32 110 python3 bench/reward_train.py --dtype float32 --out "$RES/reward_train_f32.json" ;;
+  iql) run iql ${IQL_LIMIT:-130} python3 bench/iql.py --calls 3 ${IQL_ARGS:-} --variants ${IQL_VARIANTS:-base,fused,unroll4,fused+unroll4} --trace-dir "$RES/iqltrace" --out "$RES/iql.json" ;;
+  sac) run sac_update 45 python3 bench/sac_update.py --no-fused --out "$RES/sac_update.json"
+       run sac_update_fused 45 python3 bench/sac_update.py --out "$RES/sac_update_fused.json" ;;
+  metaworld) run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json" ;;
+  online) run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:---dtype bfloat16 --steps 4096} --out "$RES/online.json" ;;
+  iqlgraph) run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json" ;;
+  encoders) run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json" ;;
+  protocol) run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
+    mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
+      runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null
+    for d in reward offline online/reach-wall/seed0; do cp runs/paper-state/$d/metrics.jsonl "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done ;;
+  *) echo "=== $1: unknown name (known: $NAMES)" ;;
+  esac
+}
+# in the order named, so a short call measures what matters most first
+for name in $WANT; do run_named "$name"; done
 exit 0
