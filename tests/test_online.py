@@ -7,7 +7,9 @@ format the loaders read), so only the online loop itself is compiled here.
 
 import dataclasses
 import json
+import logging
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -159,7 +161,7 @@ def test_iql_to_sac_restores_actor_outputs(runs):
     np.testing.assert_allclose(sac.deterministic_actions(actor, obs), ref, atol=1e-6)
 
 
-def test_resume_after_stop_matches_uninterrupted(runs):
+def test_resume_after_stop_matches_uninterrupted(runs, caplog):
     out = os.path.join(runs["root"], "resumed")
     first = online.train_online("reach", runs["r"], runs["o"], SCFG, CFG, out, progress=False, env_config=ENV,
                                 stop_after=100)  # 50 iterations: both envs 2 steps into their 3rd episode
@@ -168,9 +170,15 @@ def test_resume_after_stop_matches_uninterrupted(runs):
     assert list(np.asarray(part["loop"]["t"])) == [100 // 2 - 2 * H] * 2
     with pytest.raises(Exception, match="--resume"):
         online.train_online("reach", runs["r"], runs["o"], SCFG, CFG, out, progress=False, env_config=ENV)
-    done = online.train_online("reach", runs["r"], runs["o"], SCFG, CFG, out, progress=False, env_config=ENV,
-                               resume=True)
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        done = online.train_online("reach", runs["r"], runs["o"], SCFG, CFG, out, progress=False, env_config=ENV,
+                                   resume=True)
     assert done["env_step"] == 144 and done["updates"] == runs["summary"]["updates"]
+    # the restored state is placed like a fresh run's, and the frame encoder is reused, so the resumed
+    # run compiles none of the loop's functions again (only the small ops that restore partial episodes)
+    compiled = set(re.findall(r"Compiling jit\(([^)]*)\)", caplog.text))
+    assert compiled, "jax.log_compiles gave no records: the check below would pass vacuously"
+    assert not compiled & {"_act", "_record_step", "_start_episodes", "_finish_episodes", "_train_n", "<lambda>"}, compiled
     a, _ = online.load_online_state(runs["full"])
     b, _ = online.load_online_state(out)
     assert leaves_close(a["replay"], b["replay"], atol=1e-5)

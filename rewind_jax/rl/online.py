@@ -166,13 +166,27 @@ class OnlineConfig:
 _STATE_NAME = re.compile(r"^state-(pad)-(\d+)$|^state-(linear)-(\d+)-seed(\d+)$")
 
 
+@functools.lru_cache(maxsize=4)
+def _load_frame_encoder_cached(kind: str, path: str | None, dtype: str, stamp, **kw):
+    from rewind_jax.encoders import load_frame_encoder
+    return load_frame_encoder(kind, path, dtype, **kw)
+
+
+def _cached_frame_encoder(kind: str, path: str | None = None, dtype: str = "float32", **kw):
+    """load_frame_encoder, kept for the next call with the same arguments and unchanged weights (the
+    folder's modification time), so a process that runs several online phases (seeds, tasks, a resumed
+    run) loads and compiles the encoder once; a Hub id or missing path is keyed by its name alone."""
+    stamp = os.stat(path).st_mtime_ns if path and os.path.exists(path) else None
+    return _load_frame_encoder_cached(kind, path, dtype, stamp, **kw)
+
+
 def frame_encoder_for(kind: str, trained_on: str | None, frame_dim: int, path: str | None = None,
                       dtype: str = "float32", where: str = "reward model"):
     """The frame encoder ``kind`` ('state' | 'dinov2') that reproduces ``trained_on`` (an encoder name).
 
     Raises ValueError when ``kind`` cannot make embeddings like the ones ``where`` was trained on.
     """
-    from rewind_jax.encoders import load_frame_encoder
+    load_frame_encoder = _cached_frame_encoder
     if kind == "state":
         m = _STATE_NAME.match(trained_on or "")
         if trained_on and not m:
@@ -614,6 +628,9 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
     }
     if chunk > 1:
         state["chunk"] = chunk_rollout_init(n, chunk, ACTION_DIM)
+    # committed to the device like restored arrays, so a resumed run reuses a fresh run's compilations
+    dev = jax.devices()[0]
+    state.update({k: jax.device_put(v, dev) for k, v in state.items() if k != "loop"})
     del iql_state
     start = 0
     if resume and ckpt.latest_step() is not None:
@@ -678,7 +695,8 @@ def train_online(task: str | None, reward_ckpt: str | None, offline_ckpt: str, s
         if start == 0:
             state["episodes"] = _start_episodes(state["episodes"], jnp.ones(n, bool), emb, cur)
         else:  # the saved partial episodes already hold step t_i; act from the saved observation
-            cur = state["episodes"].obs[jnp.arange(n), jnp.asarray(t_ep)]
+            # (through the host, so it is an uncommitted array like the loop's, and `_act` is not recompiled)
+            cur = jnp.asarray(np.asarray(state["episodes"].obs[jnp.arange(n), jnp.asarray(t_ep)]))
         if start == 0 and cfg.eval_at_start and eval_venv is not None:
             evaluate(0)
         end = cfg.env_steps if stop_after is None else min(cfg.env_steps, stop_after)
