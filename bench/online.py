@@ -6,8 +6,11 @@
 
 The reward and offline run folders are made on the fly (random-init reward model and IQL state with
 the paper's sizes unless --quick), so nothing needs to be downloaded; DINOv2 uses random weights from a
-ViT-B/14 config when no checkpoint is given (timing only). Warm start is 0 (updates from the first
-episode on), so the number is the steady-state cost of fine-tuning.
+ViT-B/14 config when no checkpoint is given (timing only). Warm start is 0; a warm-up run of 132 env
+steps per env compiles every piece and fills the replay buffer with its first episodes, and the measured
+run resumes it, so SAC updates run at every measured env step: the number is the steady-state cost of
+fine-tuning (the JSON also counts the XLA compilations of the measured run: a few tiny ones restore
+its partial episodes before its timed loop, none should come inside it).
 """
 
 from __future__ import annotations
@@ -112,39 +115,57 @@ def main(argv=None) -> dict:
     instr_store = random_instruction_store(tmp, frame_name, frame_dim, "reach-wall") if a.random_text else None
     sac_cfg = SACConfig(hidden_dims=hidden, batch_size=64 if a.quick else 256, fused_optimizer=a.fused)
     env_cfg = MetaWorldConfig()
+    # The measured phase resumes the warm-up run from its last checkpoint, so its replay buffer already
+    # holds the warm-up's episodes and SAC updates run at every one of its env steps (a fresh run would
+    # do none until its first episodes end, 128 steps per env in). One replay capacity for both phases.
+    warm_total = 132 * n_envs
+    capacity = max(warm_total + steps, 1024)
+    run_dir = os.path.join(tmp, "run")
+    compiles = {"n": 0}
+
+    def _on_event(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles["n"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(_on_event)
     results = {}
     t_start = time.perf_counter()
-    print(f"[online bench] setup done in {t_start - t_setup:.0f}s; warm-up {132 * n_envs} env steps, then {steps}",
-          file=sys.stderr, flush=True)
-    # one replay capacity for both phases: a buffer of another shape would recompile every jitted piece
-    # that takes it (the SAC updates, the episode-end labelling) inside the measured phase
-    capacity = max(132 * n_envs, steps, 1024)
-    for phase, total in (("warmup", 132 * n_envs), ("measure", steps)):  # warm-up compiles every piece
-        cfg = OnlineConfig(task="reach-wall", env_steps=total, warm_start_steps=0, num_envs=n_envs,
-                           num_workers=a.num_workers, eval_episodes=0, log_every=total, ckpt_every=10 * total,
-                           replay_capacity=capacity, frame_encoder=a.frame_encoder,
-                           frame_encoder_path=path, frame_encoder_dtype=a.dtype, sync_timing=a.sync_timing,
-                           instruction_store=instr_store)
-        t0 = time.perf_counter()
-        s = train_online(None, r_dir, o_dir, sac_cfg, cfg, os.path.join(tmp, phase), progress=False,
-                         env_config=env_cfg)
-        results[phase] = (time.perf_counter() - t0, s)
-        print(f"[online bench] {phase}: {total} env steps in {results[phase][0]:.0f}s "
-              f"({s['env_step'] / max(s['seconds'], 1e-9):.1f} env steps/s in the loop)", file=sys.stderr, flush=True)
-    wall, s = results["measure"]
+    print(f"[online bench] setup done in {t_start - t_setup:.0f}s; warm-up {warm_total} env steps, then {steps} "
+          "resumed from it", file=sys.stderr, flush=True)
+    total = warm_total + steps  # one config for both (a resumed run must have its run's config)
+    cfg = OnlineConfig(task="reach-wall", env_steps=total, warm_start_steps=0, num_envs=n_envs,
+                       num_workers=a.num_workers, eval_episodes=0, log_every=total, ckpt_every=10 * total,
+                       replay_capacity=capacity, frame_encoder=a.frame_encoder,
+                       frame_encoder_path=path, frame_encoder_dtype=a.dtype, sync_timing=a.sync_timing,
+                       instruction_store=instr_store)
+    for phase in ("warmup", "measure"):  # the warm-up compiles every piece
+        t0, c0 = time.perf_counter(), compiles["n"]
+        s = train_online(None, r_dir, o_dir, sac_cfg, cfg, run_dir, resume=phase == "measure", progress=False,
+                         env_config=env_cfg, stop_after=warm_total if phase == "warmup" else None)
+        results[phase] = (time.perf_counter() - t0, s, compiles["n"] - c0)
+        done = s["env_step"] - (results["warmup"][1]["env_step"] if phase == "measure" else 0)
+        print(f"[online bench] {phase}: {done} env steps in {results[phase][0]:.0f}s "
+              f"({done / max(s['seconds'], 1e-9):.1f} env steps/s in the loop, {results[phase][2]} compilations)",
+              file=sys.stderr, flush=True)
+    wall, s, measure_compiles = results["measure"]
+    warm = results["warmup"][1]
+    measured_steps, measured_updates = s["env_step"] - warm["env_step"], s["updates"] - warm["updates"]
+    if measured_updates == 0:
+        raise SystemExit("online bench: the measured phase ran no SAC update (empty replay after the warm-up?)")
     timing = s["timing"]
     loop_s = s["seconds"]
     out = {
         "bench": "online", "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
         "cpu_count": os.cpu_count(), "frame_encoder": frame_name, "dtype": a.dtype, "num_envs": n_envs,
-        "num_workers": a.num_workers, "render": a.frame_encoder == "dinov2", "env_steps": s["env_step"],
-        "updates": s["updates"], "utd": sac_cfg.utd, "hidden_dims": list(hidden), "batch_size": sac_cfg.batch_size,
+        "num_workers": a.num_workers, "render": a.frame_encoder == "dinov2", "env_steps": measured_steps,
+        "updates": measured_updates, "utd": sac_cfg.utd, "hidden_dims": list(hidden), "batch_size": sac_cfg.batch_size,
         "reward_model_params": "paper (13.3M)" if not a.quick else "tiny", "sync_timing": a.sync_timing,
         "instruction": "random embedding" if a.random_text else "MiniLM-L6", "fused_optimizer": a.fused,
-        "loop_seconds": loop_s, "env_steps_per_s": s["env_step"] / loop_s, "updates_per_s": s["updates"] / loop_s,
+        "loop_seconds": loop_s, "env_steps_per_s": measured_steps / loop_s, "updates_per_s": measured_updates / loop_s,
+        "updates_per_env_step": measured_updates / measured_steps, "compilations_in_measured_run": measure_compiles,
         "wall_seconds_incl_setup": wall,
         "time_split_s": timing, "time_split_frac": {k: v / max(sum(timing.values()), 1e-9) for k, v in timing.items()},
-        "minutes_per_100k_env_steps": 100_000 / (s["env_step"] / loop_s) / 60,
+        "minutes_per_100k_env_steps": 100_000 / (measured_steps / loop_s) / 60,
         "note": ("without --sync-timing, device work overlaps env stepping and is charged to whichever phase "
                  "waits for it next (usually 'act')"),
     }
