@@ -54,7 +54,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small batch and few steps (CPU smoke run)")
     ap.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"])
     ap.add_argument("--steps-per-call", type=int, default=20)
-    ap.add_argument("--dropout-rng", default="rbg", choices=["rbg", "threefry", "hash"])
+    ap.add_argument("--dropout-rng", default="hash", choices=["rbg", "threefry", "hash"])
     ap.add_argument("--no-oxe", action="store_true", help="skip the run with the 80/20 OXE mix")
     ap.add_argument("--no-cost-analysis", action="store_true", help="skip XLA's cost analysis (one compile less)")
     ap.add_argument("--out", default="bench/out/reward_train.json")

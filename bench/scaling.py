@@ -51,7 +51,7 @@ def parse_args(argv=None):
     ap.add_argument("--iql-updates-per-call", type=int, default=None, help="default 200, quick 10")
     ap.add_argument("--reps", type=int, default=None, help="timed calls after the compiling one (default 5, quick 2)")
     ap.add_argument("--dtype", default="auto", choices=["auto", "float32", "bfloat16"], help="matmul dtype")
-    ap.add_argument("--dropout-rng", default="rbg", choices=["rbg", "threefry", "hash"])
+    ap.add_argument("--dropout-rng", default="hash", choices=["rbg", "threefry", "hash"])
     ap.add_argument("--out", default="bench/out/scaling.json")
     args = ap.parse_args(argv)
     q = args.quick

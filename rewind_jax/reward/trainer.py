@@ -59,11 +59,13 @@ class RewardTrainConfig:
     loss_weighting: Literal["mean", "release"] = "mean"
     """'mean': plain mean MSE over frames 1..15 of all rows; 'release': the release's four-group weighting
     (rewind_jax/reward/loss.py)."""
-    dropout_rng: Literal["rbg", "threefry", "hash"] = "rbg"
-    """Where the dropout masks come from: 'rbg' (the JAX rbg PRNG; cheaper on GPUs than threefry, and the
-    masks are ~0.5G random values per paper-size step), 'threefry' (masks identical under any sharding of
-    the batch), or 'hash' (each element's mask from a counter hash of its index and two rbg-drawn seeds per
-    dropout site, reward.model.hash_keep_mask: nothing random is materialised, also sharding-independent)."""
+    dropout_rng: Literal["rbg", "threefry", "hash"] = "hash"
+    """Where the dropout masks come from: 'hash' (each element's mask from a counter hash of its index and
+    two rbg-drawn seeds per dropout site, reward.model.hash_keep_mask: nothing random is materialised, and
+    the masks do not depend on the sharding; the fastest: the step alone 92.2 steps/s vs 78.3 for rbg on
+    an H100, 0.85x the step time of rbg on a CPU), 'rbg' (the JAX rbg PRNG; cheaper on GPUs than threefry,
+    but the masks are ~0.5G random values per paper-size step) or 'threefry' (masks identical under any
+    sharding)."""
     seed: int = 0
     """PRNG seed of initialisation and sampling."""
 
