@@ -166,18 +166,21 @@ class OnlineConfig:
 _STATE_NAME = re.compile(r"^state-(pad)-(\d+)$|^state-(linear)-(\d+)-seed(\d+)$")
 
 
+def _weights_stamp(path: str | None):
+    """(name, size, mtime) of a checkpoint folder's files (or of one file); None for a Hub id or no path."""
+    if not path or not os.path.exists(path):
+        return None
+    files = sorted(os.path.join(path, n) for n in os.listdir(path)) if os.path.isdir(path) else [path]
+    return tuple((f, st.st_size, st.st_mtime_ns) for f in files for st in [os.stat(f)])
+
+
 @functools.lru_cache(maxsize=4)
-def _load_frame_encoder_cached(kind: str, path: str | None, dtype: str, stamp, **kw):
+def _frame_encoder(kind: str, path: str | None = None, dtype: str = "float32", stamp=None, **kw):
+    """load_frame_encoder, kept for the next call with the same arguments and weight files (``stamp``, from
+    _weights_stamp), so a process that runs several online phases (seeds, tasks, a resumed run) loads and
+    compiles the encoder once."""
     from rewind_jax.encoders import load_frame_encoder
     return load_frame_encoder(kind, path, dtype, **kw)
-
-
-def _cached_frame_encoder(kind: str, path: str | None = None, dtype: str = "float32", **kw):
-    """load_frame_encoder, kept for the next call with the same arguments and unchanged weights (the
-    folder's modification time), so a process that runs several online phases (seeds, tasks, a resumed
-    run) loads and compiles the encoder once; a Hub id or missing path is keyed by its name alone."""
-    stamp = os.stat(path).st_mtime_ns if path and os.path.exists(path) else None
-    return _load_frame_encoder_cached(kind, path, dtype, stamp, **kw)
 
 
 def frame_encoder_for(kind: str, trained_on: str | None, frame_dim: int, path: str | None = None,
@@ -186,23 +189,22 @@ def frame_encoder_for(kind: str, trained_on: str | None, frame_dim: int, path: s
 
     Raises ValueError when ``kind`` cannot make embeddings like the ones ``where`` was trained on.
     """
-    load_frame_encoder = _cached_frame_encoder
     if kind == "state":
         m = _STATE_NAME.match(trained_on or "")
         if trained_on and not m:
             raise ValueError(f"frame_encoder='state', but the {where} was trained on {trained_on!r} frames; "
                              "use --online.frame-encoder dinov2 (or a reward model trained on state embeddings)")
         if m and m.group(1):
-            fe = load_frame_encoder("state", width=int(m.group(2)), mode="pad")
+            fe = _frame_encoder("state", width=int(m.group(2)), mode="pad")
         elif m:
-            fe = load_frame_encoder("state", width=int(m.group(4)), mode="linear", seed=int(m.group(5)))
+            fe = _frame_encoder("state", width=int(m.group(4)), mode="linear", seed=int(m.group(5)))
         else:
-            fe = load_frame_encoder("state", width=frame_dim, mode="pad")
+            fe = _frame_encoder("state", width=frame_dim, mode="pad")
     elif kind == "dinov2":
         if trained_on and trained_on.startswith("state-"):
             raise ValueError(f"frame_encoder='dinov2', but the {where} was trained on {trained_on!r} "
                              "(state) embeddings; use frame_encoder='state'")
-        fe = load_frame_encoder("dinov2", path, dtype)
+        fe = _frame_encoder("dinov2", path, dtype, _weights_stamp(path))
     else:
         raise ValueError(f"frame_encoder: found {kind!r}, expected 'state' or 'dinov2'")
     if trained_on and fe.name != trained_on:
