@@ -44,8 +44,9 @@ def main():
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
     ap.add_argument("--variants", default="default",
-                    help="comma list of base (per-leaf Adam, no unroll) | fused | unrollN | fused+unrollN; default = "
-                         "IQLConfig's defaults")
+                    help="comma list of base (per-leaf Adam, no unroll) | fused | unrollN | shared (critic matmuls "
+                         "against transposed kernels, critic_broadcast_inputs=False), joined by +, e.g. "
+                         "fused+unroll4+shared; default = IQLConfig's defaults")
     ap.add_argument("--trace-dir", default=None, help="also profile 100 updates of each variant into this folder")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
@@ -61,6 +62,8 @@ def parse_variant(v: str) -> dict:
     for part in v.split("+"):
         if part == "fused":
             kw["fused_optimizer"] = True
+        elif part == "shared":
+            kw["critic_broadcast_inputs"] = False
         elif part.startswith("unroll"):
             kw["scan_unroll"] = int(part[len("unroll"):])
         elif part != "base":

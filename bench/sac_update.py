@@ -37,6 +37,8 @@ def main():
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
     ap.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                     help="fused (raveled) Adam: SACConfig.fused_optimizer (--no-fused: per-leaf Adam)")
+    ap.add_argument("--broadcast-inputs", action=argparse.BooleanOptionalAction, default=True,
+                    help="SACConfig.critic_broadcast_inputs (--no-broadcast-inputs: one matmul against transposed kernels)")
     ap.add_argument("--out", default="bench/out/sac_update.json")
     args = ap.parse_args()
     obs_dim, act_dim = 384 + 768 + 4, 4
@@ -44,7 +46,7 @@ def main():
     updates = 5 if args.quick else args.updates
 
     cfg = sac.SACConfig(batch_size=args.batch, utd=args.utd, num_critics=args.num_critics, compute_dtype=args.dtype,
-                        fused_optimizer=args.fused)
+                        fused_optimizer=args.fused, critic_broadcast_inputs=args.broadcast_inputs)
     state = sac.create(jax.random.PRNGKey(0), obs_dim, act_dim, cfg)
     buf = replay.create(capacity, obs_dim, act_dim)
     chunk = min(1000, capacity)
@@ -83,7 +85,7 @@ def main():
         "updates_per_s": ups, "critic_steps_per_s": ups * cfg.utd,
         "updates_per_s_with_replay_sample": ups_sampled,
         "seconds_per_100k_env_steps_of_updates": 1e5 / ups_sampled, "quick": args.quick, "compute_dtype": args.dtype,
-        "final_critic_loss": float(m["critic_loss"]), "fused_optimizer": args.fused,
+        "final_critic_loss": float(m["critic_loss"]), "fused_optimizer": args.fused, "critic_broadcast_inputs": args.broadcast_inputs,
     }
     write_result(result, args.out)
 

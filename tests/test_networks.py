@@ -164,3 +164,25 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs_close():
     assert float(jnp.abs(q16 - q32).max()) > 0  # really computed in lower precision
     with pytest.raises(ValueError, match="compute dtype"):
         nets.MLP(hidden_dims=(4,), dtype="float16").init(jax.random.PRNGKey(0), obs)
+
+
+def test_ensemble_broadcast_inputs_changes_nothing_but_the_matmuls():
+    """broadcast_inputs=True (batched member matmuls) and False (shared inputs, in_axes=None) build the
+    same parameters and give the same Q values and parameter gradients, dropout included."""
+    obs, act = jax.random.normal(jax.random.PRNGKey(0), (9, 6)), jax.random.normal(jax.random.PRNGKey(1), (9, 2))
+    y = jax.random.normal(jax.random.PRNGKey(2), (9,))
+    mods = [nets.CriticEnsemble(num_members=4, hidden_dims=(16, 8), layer_norm=True, dropout_rate=0.3,
+                                broadcast_inputs=b) for b in (True, False)]
+    params = [m.init(jax.random.PRNGKey(3), obs, act)["params"] for m in mods]
+    jax.tree_util.tree_map(np.testing.assert_array_equal, params[0], params[1])
+
+    def loss(mod, p):
+        q = mod.apply({"params": p}, obs, act, True, rngs={"dropout": jax.random.PRNGKey(4)})
+        return ((q - y) ** 2).mean(), q
+
+    (l0, q0), g0 = jax.value_and_grad(lambda p: loss(mods[0], p), has_aux=True)(params[0])
+    (l1, q1), g1 = jax.value_and_grad(lambda p: loss(mods[1], p), has_aux=True)(params[0])
+    assert q0.shape == (4, 9)
+    np.testing.assert_allclose(q0, q1, rtol=1e-6, atol=1e-6)
+    assert float(jnp.abs(q0 - mods[0].apply({"params": params[0]}, obs, act)).max()) > 1e-3  # dropout was on
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), g0, g1)

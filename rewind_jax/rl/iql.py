@@ -79,6 +79,9 @@ class IQLConfig:
     fused_optimizer: bool = True
     """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels;
     with scan_unroll 4: 1,422 vs 1,315 updates/s on an H200, bench/results/h200/iql_variants.json)."""
+    critic_broadcast_inputs: bool = True
+    """Critic ensemble matmuls batched over members (see networks.CriticEnsemble.broadcast_inputs; same
+    numbers and parameters either way)."""
     scan_unroll: int = 4
     """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
     less loop overhead on GPU)."""
@@ -120,7 +123,8 @@ def actor_module(cfg: IQLConfig, act_dim: int) -> nets.TanhGaussianPolicy:
 
 @functools.lru_cache(maxsize=None)
 def critic_module(cfg: IQLConfig, num_members: int) -> nets.CriticEnsemble:
-    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, cfg.critic_dropout_rate, cfg.compute_dtype)
+    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, cfg.critic_dropout_rate,
+                               cfg.compute_dtype, cfg.critic_broadcast_inputs)
 
 
 @functools.lru_cache(maxsize=None)

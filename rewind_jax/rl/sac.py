@@ -73,6 +73,9 @@ class SACConfig:
     fused_optimizer: bool = True
     """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels:
     403 vs 354 UTD-4 updates/s on an H200, bench/results/h200/sac_update*.json)."""
+    critic_broadcast_inputs: bool = True
+    """Critic ensemble matmuls batched over members (see networks.CriticEnsemble.broadcast_inputs; same
+    numbers and parameters either way)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -116,7 +119,8 @@ def actor_module(cfg: SACConfig, act_dim: int) -> nets.TanhGaussianPolicy:
 
 @functools.lru_cache(maxsize=None)
 def critic_module(cfg: SACConfig, num_members: int) -> nets.CriticEnsemble:
-    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, dtype=cfg.compute_dtype)
+    return nets.CriticEnsemble(num_members, cfg.hidden_dims, cfg.activation, cfg.critic_layer_norm, dtype=cfg.compute_dtype,
+                               broadcast_inputs=cfg.critic_broadcast_inputs)
 
 
 def create(
