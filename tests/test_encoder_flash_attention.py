@@ -41,7 +41,7 @@ def test_bad_arguments():
     q = jnp.zeros((1, 8, 1, 16))
     with pytest.raises(ValueError, match="precision 'fast', expected one of"):
         flash_attention(q, q, q, scale=1.0, precision="fast", interpret=INTERPRET)
-    with pytest.raises(ValueError, match="block_q=24, expected a power of 2 >= 16"):
+    with pytest.raises(ValueError, match="block_q 24, expected a power of 2 >= 16"):
         flash_attention(q, q, q, scale=1.0, block_q=24, interpret=INTERPRET)
     with pytest.raises(ValueError, match="head dim 12, expected a power of 2 >= 16"):
         z = jnp.zeros((1, 8, 1, 12))

@@ -19,7 +19,9 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as plgpu
+
+from rewind_jax import pallas_triton
+from rewind_jax.pallas_triton import plgpu
 
 PRECISIONS = {
     "ieee": jax.lax.DotAlgorithmPreset.F32_F32_F32,  # full float32 products
@@ -29,9 +31,7 @@ PRECISIONS = {
 
 
 def check_head_dim(head_dim: int) -> None:
-    if head_dim < 16 or head_dim & (head_dim - 1):
-        raise ValueError(f"flash attention: head dim {head_dim}, expected a power of 2 >= 16 "
-                         "(Triton tiles); use attention='xla' for this model")
+    pallas_triton.check_tile("flash attention", "head dim", head_dim, "attention='xla' for this model")
 
 
 def _kernel(q_ref, k_ref, v_ref, o_ref, *, seq_len: int, block_q: int, block_k: int, scale: float,
@@ -79,10 +79,10 @@ def flash_attention(q, k, v, *, scale: float, precision: str = "tf32x3", block_q
     b, n, h, d = q.shape
     if k.shape != q.shape or v.shape != q.shape:
         raise ValueError(f"flash attention: q, k, v shapes {q.shape}, {k.shape}, {v.shape}, expected equal")
+    pallas_triton.require("flash attention", "attention='xla'")
     check_head_dim(d)
     for name, blk in (("block_q", block_q), ("block_k", block_k)):
-        if blk < 16 or blk & (blk - 1):
-            raise ValueError(f"flash attention: {name}={blk}, expected a power of 2 >= 16")
+        pallas_triton.check_tile("flash attention", name, blk, "another block size")
     kernel = functools.partial(_kernel, seq_len=n, block_q=block_q, block_k=block_k, scale=float(scale),
                                precision=PRECISIONS[precision])
     seq = pl.BlockSpec((None, n, None, d), lambda i, bi, hi: (bi, 0, hi, 0))

@@ -19,7 +19,9 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
-from jax.experimental.pallas import triton as plgpu
+
+from rewind_jax import pallas_triton
+from rewind_jax.pallas_triton import plgpu
 
 
 def lowbias32(x: jax.Array) -> jax.Array:
@@ -152,8 +154,8 @@ def fused_causal_attention(qkv: jax.Array, seeds: jax.Array, *, num_heads: int, 
     if three_d % (3 * num_heads):
         raise ValueError(f"fused attention: last dim {three_d}, expected a multiple of 3 x {num_heads} heads")
     hd = three_d // (3 * num_heads)
-    if hd < 16 or hd & (hd - 1):
-        raise ValueError(f"fused attention: head dim {hd}, expected a power of 2 >= 16; use attention='xla'")
+    pallas_triton.require("fused attention", "attention='xla'")
+    pallas_triton.check_tile("fused attention", "head dim", hd, "attention='xla'")
     if n > 128:
         raise ValueError(f"fused attention: {n} tokens, expected <= 128 (one tile per sequence); use 'xla'")
     if b * num_heads * n * n >= 2 ** 32:
