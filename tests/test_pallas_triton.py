@@ -33,3 +33,21 @@ def test_tile_check():
     for bad in (8, 24, 0):
         with pytest.raises(ValueError, match=f"k: block {bad}, expected a power of 2 >= 16; use x"):
             pallas_triton.check_tile("k", "block", bad, "x")
+
+
+# the kernels' Pallas -> Triton IR lowering runs on a CPU machine too (cross-platform lowering for CUDA):
+# what is left untested without a GPU is XLA's Triton -> PTX compile and the timing
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
+def test_kernels_lower_to_triton_for_cuda(dtype):
+    seeds = jnp.zeros(2, jnp.uint32)
+
+    def reward(x):  # forward and backward kernels (the paper model: 17 tokens, 8 heads of 64)
+        out, vjp = jax.vjp(lambda x: fused_causal_attention(x, seeds, num_heads=8, rate=0.1), x)
+        return out, vjp(jnp.ones_like(out))[0]
+
+    precision = "tf32x3" if dtype == jnp.float32 else "native"
+    flash = lambda q: flash_attention(q, q, q, scale=0.125, precision=precision)  # noqa: E731  DINOv2-B/14 at 224
+    for f, x, calls in ((reward, jnp.ones((4, 17, 1536), dtype), 2), (flash, jnp.ones((2, 257, 12, 64), dtype), 1)):
+        hlo = jax.jit(f).trace(x).lower(lowering_platforms=("cuda",)).as_text()
+        assert hlo.count("custom_call @__gpu$xla.gpu.triton") == calls
+    assert "grid_x = 5 : i32, grid_y = 2 : i32, grid_z = 12 : i32" in hlo  # 257 tokens in 5 query blocks
