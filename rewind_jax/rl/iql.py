@@ -80,8 +80,8 @@ class IQLConfig:
     """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels;
     with scan_unroll 4: 1,422 vs 1,315 updates/s on an H200, bench/results/h200/iql_variants.json)."""
     critic_broadcast_inputs: bool = True
-    """Critic ensemble matmuls batched over members (see networks.CriticEnsemble.broadcast_inputs; same
-    numbers and parameters either way)."""
+    """Critic ensemble matmuls batched over members (see networks.CriticEnsemble.broadcast_inputs; the
+    same function, to float rounding, and parameters either way)."""
     scan_unroll: int = 4
     """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
     less loop overhead on GPU)."""

@@ -110,8 +110,8 @@ class CriticEnsemble(nn.Module):
     """Give every member its own (broadcast) copy of the inputs, so the first layer is a batched matmul
     against the stored (members, in, out) kernels. False maps the shared inputs with ``in_axes=None``,
     which XLA turns into one matmul against a transposed copy of all members' first-layer kernels (and
-    the transpose back for their gradient). Same numbers, same parameters; on a 2-core CPU the paper
-    critics' loss and gradient take 0.85x the time with True."""
+    the transpose back for their gradient). The same function (equal to float rounding) and parameters;
+    on a 2-core CPU the paper critics' loss and gradient take 0.85x the time with True."""
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, training: bool = False) -> jax.Array:

@@ -74,8 +74,8 @@ class SACConfig:
     """Adam over each network's parameters raveled into one vector (same numbers, fewer GPU kernels:
     403 vs 354 UTD-4 updates/s on an H200, bench/results/h200/sac_update*.json)."""
     critic_broadcast_inputs: bool = True
-    """Critic ensemble matmuls batched over members (see networks.CriticEnsemble.broadcast_inputs; same
-    numbers and parameters either way)."""
+    """Critic ensemble matmuls batched over members (see networks.CriticEnsemble.broadcast_inputs; the
+    same function, to float rounding, and parameters either way)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
