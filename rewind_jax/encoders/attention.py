@@ -30,10 +30,6 @@ PRECISIONS = {
 }
 
 
-def check_head_dim(head_dim: int) -> None:
-    pallas_triton.check_tile("flash attention", "head dim", head_dim, "attention='xla' for this model")
-
-
 def _kernel(q_ref, k_ref, v_ref, o_ref, *, seq_len: int, block_q: int, block_k: int, scale: float,
             precision):
     """One (query block, batch, head): refs are (N, D) views of one sequence and head."""
@@ -80,7 +76,7 @@ def flash_attention(q, k, v, *, scale: float, precision: str = "tf32x3", block_q
     if k.shape != q.shape or v.shape != q.shape:
         raise ValueError(f"flash attention: q, k, v shapes {q.shape}, {k.shape}, {v.shape}, expected equal")
     pallas_triton.require("flash attention", "attention='xla'")
-    check_head_dim(d)
+    pallas_triton.check_tile("flash attention", "head dim", d, "attention='xla' for this model")
     for name, blk in (("block_q", block_q), ("block_k", block_k)):
         pallas_triton.check_tile("flash attention", name, blk, "another block size")
     kernel = functools.partial(_kernel, seq_len=n, block_q=block_q, block_k=block_k, scale=float(scale),
@@ -106,4 +102,4 @@ def einsum_attention(q, k, v, *, scale: float, precision=None):
     return jnp.einsum("bhqk,bkhd->bqhd", p, v, precision=precision)
 
 
-__all__ = ["flash_attention", "einsum_attention", "check_head_dim", "PRECISIONS"]
+__all__ = ["flash_attention", "einsum_attention", "PRECISIONS"]

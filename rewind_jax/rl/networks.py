@@ -115,10 +115,11 @@ class CriticEnsemble(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array, training: bool = False) -> jax.Array:
-        in_axes = (0, 0, None) if self.broadcast_inputs else None
+        in_axes = None  # obs and action shared by every member
         if self.broadcast_inputs:
             obs = jnp.broadcast_to(obs, (self.num_members,) + obs.shape)
             action = jnp.broadcast_to(action, (self.num_members,) + action.shape)
+            in_axes = (0, 0, None)  # a copy per member; ``training`` shared
         members = nn.vmap(
             Critic,
             variable_axes={"params": 0},
