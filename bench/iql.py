@@ -44,9 +44,10 @@ def main():
     ap.add_argument("--calls", type=int, default=5)
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="matmul compute dtype")
     ap.add_argument("--variants", default="default",
-                    help="comma list of base (per-leaf Adam, no unroll) | fused | unrollN | shared (critic matmuls "
+                    help="comma list of base (per-leaf Adam, no unroll, separate passes) | fused | unrollN | merged "
+                         "(actor, critics and targets in one pass) | mergedactor (actor and critics) | shared (critic matmuls "
                          "against transposed kernels, critic_broadcast_inputs=False), joined by +, e.g. "
-                         "fused+unroll4+shared; default = IQLConfig's defaults")
+                         "fused+unroll4+merged; default = IQLConfig's defaults")
     ap.add_argument("--trace-dir", default=None, help="also profile 100 updates of each variant into this folder")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
@@ -58,10 +59,12 @@ def main():
 def parse_variant(v: str) -> dict:
     if v == "default":
         return {}
-    kw = {"fused_optimizer": False, "scan_unroll": 1}
+    kw = {"fused_optimizer": False, "scan_unroll": 1, "merged_passes": "none"}
     for part in v.split("+"):
         if part == "fused":
             kw["fused_optimizer"] = True
+        elif part in ("merged", "mergedactor"):
+            kw["merged_passes"] = "actor+targets" if part == "merged" else "actor"
         elif part == "shared":
             kw["critic_broadcast_inputs"] = False
         elif part.startswith("unroll"):

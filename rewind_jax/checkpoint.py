@@ -77,6 +77,7 @@ LEGACY_VALUES: dict[str, Any] = {
     "compute_dtype": "float32",  # IQL / SAC
     "fused_optimizer": False,  # IQL / SAC: per-leaf Adam before
     "scan_unroll": 1,  # IQL
+    "merged_passes": "none",  # IQL: separate actor / critic / target passes before
     "instruction_store": None,  # online
     "action_chunk": 1,  # online, labelling
     "chunk_execution": "open_loop",

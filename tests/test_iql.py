@@ -119,6 +119,31 @@ def test_fused_optimizer_and_scan_unroll_give_the_same_updates():
         iql.IQLConfig(scan_unroll=0)
 
 
+def test_merged_passes_give_the_same_updates():
+    """Actor + critics (+ sampled targets) as one batched pass: the same updates as separate passes;
+    networks that cannot merge (no LayerNorm in the actor) fall back to separate passes."""
+    data, _ = _dataset()
+    key = jax.random.PRNGKey(4)
+    runs = {}
+    for mode in ("none", "actor", "actor+targets"):
+        cfg = iql.IQLConfig(**SMALL, merged_passes=mode)
+        assert iql.merged_passes(cfg) == mode
+        runs[mode] = iql.update_n(iql.create(jax.random.PRNGKey(0), 4, 1, cfg), key, data, CHUNK)
+    ref_state, ref_m = runs["none"]
+    for mode in ("actor", "actor+targets"):
+        state, m = runs[mode]
+        for a, b in zip(jax.tree_util.tree_leaves(ref_state), jax.tree_util.tree_leaves(state)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        for k in ref_m:
+            np.testing.assert_allclose(np.asarray(m[k]), np.asarray(ref_m[k]), rtol=1e-5, atol=1e-6, err_msg=k)
+    assert float(jnp.abs(ref_state.actor.params["mean"]["kernel"]
+                         - iql.create(jax.random.PRNGKey(0), 4, 1, iql.IQLConfig(**SMALL)).actor.params["mean"]["kernel"]).max()) > 1e-4
+    assert iql.merged_passes(iql.IQLConfig(**SMALL, actor_layer_norm=False, merged_passes="actor")) == "none"
+    assert iql.merged_passes(iql.IQLConfig(**SMALL)) == "none"  # 'auto' on a CPU
+    with pytest.raises(ValueError, match="merged_passes"):
+        iql.IQLConfig(merged_passes="all")
+
+
 def test_sharded_update_n_on_4_devices_matches_1_device():
     script = textwrap.dedent(
         """

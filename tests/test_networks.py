@@ -186,3 +186,43 @@ def test_ensemble_broadcast_inputs_changes_nothing_but_the_matmuls():
     np.testing.assert_allclose(q0, q1, rtol=1e-6, atol=1e-6)
     assert float(jnp.abs(q0 - mods[0].apply({"params": params[0]}, obs, act)).max()) > 1e-3  # dropout was on
     jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), g0, g1)
+
+
+@pytest.mark.parametrize("dtype,broadcast", [("float32", True), ("float32", False), ("bfloat16", True)])
+def test_merged_policy_and_critics_pass_equals_separate_applies(dtype, broadcast):
+    """One batched trunk pass over a policy and two ensembles (10 and 2 members) gives each network's own
+    outputs and parameter gradients, and refuses networks it cannot merge."""
+    obs, act = jax.random.normal(jax.random.PRNGKey(0), (12, 7)), jnp.tanh(jax.random.normal(jax.random.PRNGKey(1), (12, 3)))
+    kw = dict(hidden_dims=(16, 8), layer_norm=True, dtype=dtype)
+    policy = nets.TanhGaussianPolicy(3, **kw)
+    critic = nets.CriticEnsemble(num_members=10, broadcast_inputs=broadcast, **kw)
+    pair = nets.CriticEnsemble(num_members=2, broadcast_inputs=broadcast, **kw)
+    p_actor = policy.init(jax.random.PRNGKey(2), obs)["params"]
+    p_critic = critic.init(jax.random.PRNGKey(3), obs, act)["params"]
+    p_pair = pair.init(jax.random.PRNGKey(4), obs, act)["params"]
+    w = jax.random.normal(jax.random.PRNGKey(5), (4,))
+
+    def scalar(mean, log_std, q, q2):  # a loss touching every output
+        return w[0] * mean.sum() + w[1] * (log_std**2).sum() + w[2] * (q**2).sum() + w[3] * jnp.sin(q2).sum()
+
+    def merged(pa, pc, pp):
+        mean, log_std, (q, q2) = nets.policy_and_critics_apply(policy, critic, pa, (pc, pp), obs, act)
+        return scalar(mean, log_std, q, q2), (mean, log_std, q, q2)
+
+    def separate(pa, pc, pp):
+        mean, log_std = policy.apply({"params": pa}, obs)
+        q, q2 = critic.apply({"params": pc}, obs, act), pair.apply({"params": pp}, obs, act)
+        return scalar(mean, log_std, q, q2), (mean, log_std, q, q2)
+
+    (_, out_m), g_m = jax.value_and_grad(merged, argnums=(0, 1, 2), has_aux=True)(p_actor, p_critic, p_pair)
+    (_, out_s), g_s = jax.value_and_grad(separate, argnums=(0, 1, 2), has_aux=True)(p_actor, p_critic, p_pair)
+    assert [o.shape for o in out_m] == [(12, 3), (12, 3), (10, 12), (2, 12)]
+    tol = dict(rtol=1e-5, atol=1e-5) if dtype == "float32" else dict(rtol=2e-2, atol=2e-2)
+    for a, b in zip(out_m, out_s):
+        np.testing.assert_allclose(a, b, **tol)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, **tol), g_m, g_s)
+    assert float(jnp.abs(out_s[2][0] - out_s[2][1]).max()) > 1e-3  # members really differ
+    assert not nets.can_merge_passes(nets.TanhGaussianPolicy(3, **{**kw, "layer_norm": False}), critic)
+    dropout_critic = nets.CriticEnsemble(num_members=10, dropout_rate=0.1, **kw)
+    with pytest.raises(ValueError, match="trunks differ"):
+        nets.policy_and_critics_apply(policy, dropout_critic, p_actor, (p_critic,), obs, act)

@@ -1,6 +1,7 @@
 """Offline phase: labelling is the per-prefix reward (+ bonus), transitions line up, IQL runs, resumes
 bit-for-bit and restores the same actor."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -111,6 +112,14 @@ def test_offline_resume_and_restore(store, reward_run, tmp_path):
     assert cfg_a == IQL
     for x, y in zip(jax.tree_util.tree_leaves(sa.actor.params), jax.tree_util.tree_leaves(sb.actor.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # a run resumes under another merged_passes (a speed setting: the same function to float rounding)
+    train_offline(reward_run, store, IQL, OFF, str(tmp_path / "c"), progress=False, stop_after=20, run_config=rc)
+    merged = dataclasses.replace(IQL, merged_passes="actor+targets")
+    c = train_offline(reward_run, store, merged, OFF, str(tmp_path / "c"), progress=False, resume=True, run_config=rc)
+    assert c["step"] == 40
+    sc, _, _ = load_offline_checkpoint(str(tmp_path / "c"))
+    for x, y in zip(jax.tree_util.tree_leaves(sa.critic.params), jax.tree_util.tree_leaves(sc.critic.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
     obs, _ = load_transitions(str(tmp_path / "a" / "transitions.h5"))
     acts = iql.deterministic_actions(sa.actor, jnp.asarray(obs["obs"][:8]))
     assert acts.shape == (8, 4) and np.all(np.abs(np.asarray(acts)) < 1)

@@ -23,12 +23,17 @@ from typing import Any, Sequence
 import flax.struct
 import jax
 import jax.numpy as jnp
+import optax
 from flax.training.train_state import TrainState
 from jax.sharding import Mesh
 
 from rewind_jax import parallel
 from rewind_jax.rl import networks as nets
 
+MERGED_PASSES = ("auto", "none", "actor", "actor+targets")
+AUTO_MERGED_PASSES_GPU = "none"
+"""What merged_passes='auto' means on a GPU: "none" until the merged passes have been timed on one
+(bench/iql.py --variants fused+unroll4,fused+unroll4+mergedactor,fused+unroll4+merged)."""
 DATA_KEYS = ("obs", "actions", "rewards", "next_obs", "dones")
 OPTIONAL_KEYS = ("discounts",)
 
@@ -85,6 +90,14 @@ class IQLConfig:
     scan_unroll: int = 4
     """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
     less loop overhead on GPU)."""
+    merged_passes: str = "auto"
+    """"actor": the actor and the N critics run as one batched trunk pass (forward before the value step,
+    backward after it); "actor+targets": the k sampled target critics join that pass too (their forward only,
+    though the batched backward spends FLOPs on them); "none": separate passes. Merging needs the actor and
+    critic trunks to be the same MLP without dropout (the default networks); otherwise passes stay separate.
+    The same function, to float rounding, in fewer, larger kernels. "auto": "none" on a CPU (where merging
+    is 0.86-0.90x the updates/s of separate passes on 2 cores: more FLOPs per kernel and a copy of the
+    stacked parameters), ``AUTO_MERGED_PASSES_GPU`` on a GPU. Not part of a run's identity."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_dims", tuple(int(h) for h in self.hidden_dims))
@@ -98,6 +111,7 @@ class IQLConfig:
             ("critics_sampled", 1 <= self.critics_sampled <= self.num_critics, "in [1, num_critics]"),
             ("weight_clip", self.weight_clip > 0, "> 0"),
             ("scan_unroll", self.scan_unroll >= 1, ">= 1"),
+            ("merged_passes", self.merged_passes in MERGED_PASSES, f"one of {MERGED_PASSES}"),
             ("hidden_dims", len(self.hidden_dims) >= 1 and min(self.hidden_dims) >= 1, "non-empty, positive"),
         ]
         nets.check_config(self, checks)
@@ -163,6 +177,16 @@ def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
     return weight * diff**2
 
 
+def merged_passes(cfg: IQLConfig) -> str:
+    """Which passes ``_update`` merges: ``cfg.merged_passes`` ('auto' resolved for the default backend), or
+    "none" where the networks cannot merge."""
+    mode = cfg.merged_passes
+    if mode == "auto":
+        mode = AUTO_MERGED_PASSES_GPU if jax.default_backend() in ("gpu", "cuda") else "none"
+    ok = nets.can_merge_passes(actor_module(cfg, 1), critic_module(cfg, cfg.num_critics))
+    return mode if ok else "none"
+
+
 def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dict]:
     cfg = state.config
     k_sub, k_value, k_actor, k_critic = jax.random.split(key, 4)
@@ -170,7 +194,23 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
 
     # Target Q from k sampled target members; shared by the value and actor steps (the target is fixed).
     sub_params = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
-    target_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub_params}, obs, actions).min(axis=0)
+    mode = merged_passes(cfg)
+    merged = mode != "none"
+    if merged:
+        # actor and critics (and sampled targets) forward now in one pass; its backward once the value step
+        # has given the AWR weights and TD targets (neither network's forward depends on the value network)
+        def forward(actor_params, critic_params):
+            trees = (critic_params, sub_params) if mode == "actor+targets" else (critic_params,)
+            mean, log_std, qs = nets.policy_and_critics_apply(
+                actor_module(cfg, state.actor.params["mean"]["bias"].shape[-1]), critic_module(cfg, cfg.num_critics),
+                actor_params, trees, obs, actions)
+            return (mean, log_std, qs[0]), qs[1:]
+
+        (mean, log_std, q), pullback, target_qs = jax.vjp(forward, state.actor.params, state.critic.params, has_aux=True)
+    if mode == "actor+targets":
+        target_q = target_qs[0].min(axis=0)
+    else:
+        target_q = critic_module(cfg, cfg.critics_sampled).apply({"params": sub_params}, obs, actions).min(axis=0)
 
     def value_loss_fn(params):
         v = state.value.apply_fn({"params": params}, obs, True, rngs={"dropout": k_value})
@@ -184,22 +224,35 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
     v_new, next_v = jnp.split(value.apply_fn({"params": value.params}, jnp.concatenate([obs, batch["next_obs"]])), 2)
     adv = target_q - v_new
     weights = jnp.minimum(jnp.exp(cfg.temperature * adv), cfg.weight_clip)
-
-    def actor_loss_fn(params):
-        mean, log_std = state.actor.apply_fn({"params": params}, obs, True, rngs={"dropout": k_actor})
-        log_prob = nets.tanh_gaussian_log_prob(mean, log_std, actions, cfg.action_eps)
-        return -(weights * log_prob).mean(), log_prob
-
-    (actor_loss, log_prob), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor.params)
-    actor = state.actor.apply_gradients(grads=g)
-
     discount = batch["discounts"] if "discounts" in batch else cfg.gamma
     td_target = batch["rewards"] + discount * (1.0 - batch["dones"]) * next_v
 
-    # sum over members of each member's batch-mean squared TD error (as in the reference)
-    critic, target, critic_loss, q = nets.td_regression(state.critic, state.target_critic_params, obs, actions,
-                                                        td_target, cfg.tau, reduce="sum_members",
-                                                        rngs={"dropout": k_critic})
+    def actor_loss_of(mean, log_std):
+        log_prob = nets.tanh_gaussian_log_prob(mean, log_std, actions, cfg.action_eps)
+        return -(weights * log_prob).mean(), log_prob
+
+    if merged:
+        def head_losses(mean, log_std, q):
+            actor_loss, log_prob = actor_loss_of(mean, log_std)
+            critic_loss = ((q - td_target[None]) ** 2).mean(axis=1).sum()  # as in td_regression "sum_members"
+            return actor_loss + critic_loss, (actor_loss, critic_loss, log_prob)
+
+        (_, (actor_loss, critic_loss, log_prob)), cotangents = jax.value_and_grad(
+            head_losses, argnums=(0, 1, 2), has_aux=True)(mean, log_std, q)
+        g_actor, g_critic = pullback(cotangents)
+        actor = state.actor.apply_gradients(grads=g_actor)
+        critic = state.critic.apply_gradients(grads=g_critic)
+        target = optax.incremental_update(critic.params, state.target_critic_params, cfg.tau)
+    else:
+        def actor_loss_fn(params):
+            return actor_loss_of(*state.actor.apply_fn({"params": params}, obs, True, rngs={"dropout": k_actor}))
+
+        (actor_loss, log_prob), g = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor.params)
+        actor = state.actor.apply_gradients(grads=g)
+        # sum over members of each member's batch-mean squared TD error (as in the reference)
+        critic, target, critic_loss, q = nets.td_regression(state.critic, state.target_critic_params, obs, actions,
+                                                            td_target, cfg.tau, reduce="sum_members",
+                                                            rngs={"dropout": k_critic})
     metrics = {
         "value_loss": value_loss,
         "actor_loss": actor_loss,

@@ -133,6 +133,52 @@ class CriticEnsemble(nn.Module):
         )
 
 
+def can_merge_passes(policy: "TanhGaussianPolicy", critic: CriticEnsemble) -> bool:
+    """Whether ``policy_and_critics_apply`` computes this policy and critic: their trunks must be the same
+    MLP (widths, activation, LayerNorm, dtype) with no dropout (the merged pass has no per-network RNG)."""
+    return (tuple(policy.hidden_dims) == tuple(critic.hidden_dims) and policy.activation == critic.activation
+            and policy.layer_norm == critic.layer_norm and policy.dtype == critic.dtype
+            and not policy.dropout_rate and not critic.dropout_rate)
+
+
+def policy_and_critics_apply(policy: "TanhGaussianPolicy", critic: CriticEnsemble, actor_params, critic_trees,
+                             obs: jax.Array, action: jax.Array):
+    """``policy.apply`` at obs and ``CriticEnsemble.apply`` of every tree in ``critic_trees`` at (obs, action),
+    as ONE batched trunk pass over all their members (the policy is one more member): the same function, to
+    float rounding, in about a third of the kernels of separate passes. The policy's first kernel gets zero
+    rows for the action columns of the critics' input, so it still sees obs only.
+
+    ``critic_trees``: CriticEnsemble parameter trees (any member counts); requires ``can_merge_passes``.
+    Returns (mean (B, A), log_std (B, A), [Q (members, B) per tree]).
+    """
+    if not can_merge_passes(policy, critic):
+        raise ValueError("policy_and_critics_apply: the policy and critic trunks differ (or use dropout); "
+                         "apply them separately")
+    x = jnp.concatenate([obs, action], axis=-1)
+    actor_trunk = dict(actor_params["trunk"])
+    first = dict(actor_trunk["dense_0"])
+    first["kernel"] = jnp.pad(first["kernel"], ((0, action.shape[-1]), (0, 0)))
+    actor_trunk["dense_0"] = first
+    trunks = [t["members"]["trunk"] for t in critic_trees] + [jax.tree_util.tree_map(lambda p: p[None], actor_trunk)]
+    sizes = [jax.tree_util.tree_leaves(t)[0].shape[0] for t in trunks]
+    stacked = jax.tree_util.tree_map(lambda *ps: jnp.concatenate(ps), *trunks)
+    mlp = MLP(critic.hidden_dims, critic.activation, critic.layer_norm, None, dtype=critic.dtype)
+    trunk = lambda p, xx: mlp.apply({"params": p}, xx)
+    if critic.broadcast_inputs:  # the same layout choice as CriticEnsemble
+        feats = jax.vmap(trunk)(stacked, jnp.broadcast_to(x, (sum(sizes),) + x.shape))
+    else:
+        feats = jax.vmap(trunk, in_axes=(0, None))(stacked, x)
+    head = lambda p, f: nn.Dense(1).apply({"params": p}, f)[..., 0]
+    qs, start = [], 0
+    for tree, size in zip(critic_trees, sizes):
+        qs.append(jax.vmap(head)(tree["members"]["head"], feats[start:start + size]))
+        start += size
+    dense = nn.Dense(policy.act_dim)
+    mean = dense.apply({"params": actor_params["mean"]}, feats[-1])
+    log_std = dense.apply({"params": actor_params["log_std"]}, feats[-1])
+    return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX), qs
+
+
 def subsample_members(key: jax.Array, params, num_members: int, k: int):
     """Pick ``k`` of ``num_members`` ensemble members uniformly WITHOUT replacement.
 

@@ -99,7 +99,7 @@ def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cf
     ckpt_dir_last = os.path.join(out_dir, "checkpoints", "last")
     if not resume and os.path.isdir(ckpt_dir_last) and os.listdir(ckpt_dir_last):
         raise CheckpointError(f"{out_dir}: already holds checkpoints; pass --resume or choose another --out")
-    ckpt = RunCheckpoints(out_dir, run_config, ignore_on_resume=("resume", "offline.updates_per_call"))
+    ckpt = RunCheckpoints(out_dir, run_config, ignore_on_resume=("resume", "offline.updates_per_call", "iql.merged_passes"))
     mesh = None if cfg.num_devices == 1 or (cfg.num_devices is None and jax.device_count() == 1) \
         else parallel.make_mesh(cfg.num_devices)
     k_init, k_run = jax.random.split(jax.random.PRNGKey(cfg.seed))
