@@ -43,7 +43,7 @@ run_named() {  # one benchmark by name
        run sac_update_fused 45 python3 bench/sac_update.py --out "$RES/sac_update_fused.json" ;;
   metaworld) run metaworld_env 75 env MUJOCO_GL=egl python3 bench/metaworld_env.py --quick --out "$RES/metaworld_env.json" ;;
   online) run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:---dtype bfloat16 --steps 4096} --out "$RES/online.json" ;;
-  iqlgraph) run iql_graphs 70 env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 --variants base,fused+unroll4 --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json" ;;
+  iqlgraph) run iql_graphs ${IQLGRAPH_LIMIT:-70} env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 ${IQLGRAPH_ARGS:-} --variants ${IQLGRAPH_VARIANTS:-base,fused+unroll4} --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json" ;;
   encoders) run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json" ;;
   protocol) run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
     mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
