@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import flax.struct
 import jax
@@ -90,7 +90,7 @@ class IQLConfig:
     scan_unroll: int = 4
     """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
     less loop overhead on GPU)."""
-    merged_passes: str = "auto"
+    merged_passes: Literal["auto", "none", "actor", "actor+targets"] = "auto"
     """"actor": the actor and the N critics run as one batched trunk pass (forward before the value step,
     backward after it); "actor+targets": the k sampled target critics join that pass too (their forward only,
     though the batched backward spends FLOPs on them); "none": separate passes. Merging needs the actor and
