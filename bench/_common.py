@@ -80,3 +80,20 @@ def summarise_kernels(kernels, top: int = 40, per: int = 1) -> dict:
     return {"per": per, "kernels": sum(c for c, _ in by.values()) / per, "busy_us": busy / per,
             "top": [{"name": n[:160], "count": c / per, "us": d / per, "share": d / busy if busy else None}
                     for n, (c, d) in rows[:top]]}
+
+
+def compiled_op_count(compiled) -> int:
+    """Instructions of a compiled XLA module's entry computation that do work (fusions, dots, copies, custom
+    calls; not parameters, tuples, constants or bitcasts): on a GPU roughly the kernels one call launches
+    outside loops, a proxy for launch-bound work that needs no profiler."""
+    text = compiled.as_text()
+    entry = text[text.index("ENTRY"):].split("\n}\n")[0]
+    skip = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
+    count = 0
+    for line in entry.splitlines()[1:]:
+        if " = " not in line:
+            continue
+        rhs = line.split(" = ", 1)[1].split("(", 1)[0].split()
+        if rhs and rhs[-1] not in skip:
+            count += 1
+    return count

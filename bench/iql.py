@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax
-from _common import device_info, kernel_summary, trace_call, write_result
+from _common import compiled_op_count, device_info, kernel_summary, trace_call, write_result
 import jax.numpy as jnp
 
 from rewind_jax.rl import iql
@@ -102,6 +102,9 @@ def run_variant(args, variant: str) -> dict:
         "target_updates_per_s_h100": 2000, "quick": args.quick, "compute_dtype": args.dtype,
         "final_critic_loss": float(m["critic_loss"][-1]), "variant": variant,
     }
+    one = iql.update.lower(state, jax.random.PRNGKey(98), iql.sample_batch(jax.random.PRNGKey(97), data, args.batch))
+    result["update_compiled_ops"] = compiled_op_count(one.compile())  # one update, outside the scan
+    result["merged_passes"] = iql.merged_passes(cfg)
     if args.trace_dir:
         holder = {"s": state}
 

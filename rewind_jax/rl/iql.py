@@ -96,7 +96,7 @@ class IQLConfig:
     though the batched backward spends FLOPs on them); "none": separate passes. Merging needs the actor and
     critic trunks to be the same MLP without dropout (the default networks); otherwise passes stay separate.
     The same function, to float rounding, in fewer, larger kernels. "auto": "none" on a CPU (where merging
-    is slower: 0.7-0.9x the updates/s of separate passes on 2 cores, which are compute-bound and pay for
+    is slower: 0.71-0.94x the updates/s of separate passes on 2 cores, which are compute-bound and pay for
     the copy of the stacked parameters; bench/results/cpu/iql_merged_passes_cpu.json),
     ``AUTO_MERGED_PASSES_GPU`` on a GPU. Not part of a run's identity."""
 
