@@ -48,6 +48,8 @@ def main():
                          "(actor, critics and targets in one pass) | mergedactor (actor and critics) | shared (critic matmuls "
                          "against transposed kernels, critic_broadcast_inputs=False), joined by +, e.g. "
                          "fused+unroll4+merged; default = IQLConfig's defaults")
+    ap.add_argument("--op-count", action="store_true",
+                    help="also compile one update alone and record its working HLO op count (one more compile)")
     ap.add_argument("--trace-dir", default=None, help="also profile 100 updates of each variant into this folder")
     ap.add_argument("--out", default="bench/out/iql.json")
     args = ap.parse_args()
@@ -102,9 +104,10 @@ def run_variant(args, variant: str) -> dict:
         "target_updates_per_s_h100": 2000, "quick": args.quick, "compute_dtype": args.dtype,
         "final_critic_loss": float(m["critic_loss"][-1]), "variant": variant,
     }
-    one = iql.update.lower(state, jax.random.PRNGKey(98), iql.sample_batch(jax.random.PRNGKey(97), data, args.batch))
-    result["update_compiled_ops"] = compiled_op_count(one.compile())  # one update, outside the scan
     result["merged_passes"] = iql.merged_passes(cfg)
+    if args.op_count:
+        one = iql.update.lower(state, jax.random.PRNGKey(98), iql.sample_batch(jax.random.PRNGKey(97), data, args.batch))
+        result["update_compiled_ops"] = compiled_op_count(one.compile())  # one update, outside the scan
     if args.trace_dir:
         holder = {"s": state}
 

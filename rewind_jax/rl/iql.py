@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import typing
 from typing import Any, Literal, Sequence
 
 import flax.struct
@@ -30,7 +31,8 @@ from jax.sharding import Mesh
 from rewind_jax import parallel
 from rewind_jax.rl import networks as nets
 
-MERGED_PASSES = ("auto", "none", "actor", "actor+targets")
+MergedPasses = Literal["auto", "none", "actor", "actor+targets"]
+MERGED_PASSES = typing.get_args(MergedPasses)
 AUTO_MERGED_PASSES_GPU = "none"
 """What merged_passes='auto' means on a GPU: "none" until the merged passes have been timed on one
 (bench/iql.py --variants fused+unroll4,fused+unroll4+mergedactor,fused+unroll4+merged)."""
@@ -90,7 +92,7 @@ class IQLConfig:
     scan_unroll: int = 4
     """Updates per iteration of ``update_n``'s lax.scan (same numbers; > 1 trades compile time for
     less loop overhead on GPU)."""
-    merged_passes: Literal["auto", "none", "actor", "actor+targets"] = "auto"
+    merged_passes: MergedPasses = "auto"
     """"actor": the actor and the N critics run as one batched trunk pass (forward before the value step,
     backward after it); "actor+targets": the k sampled target critics join that pass too (their forward only,
     though the batched backward spends FLOPs on them); "none": separate passes. Merging needs the actor and
@@ -235,7 +237,7 @@ def _update(state: IQLState, key: jax.Array, batch: dict) -> tuple[IQLState, dic
     if merged:
         def head_losses(mean, log_std, q):
             actor_loss, log_prob = actor_loss_of(mean, log_std)
-            critic_loss = ((q - td_target[None]) ** 2).mean(axis=1).sum()  # as in td_regression "sum_members"
+            critic_loss = nets.td_loss(q, td_target, reduce="sum_members")
             return actor_loss + critic_loss, (actor_loss, critic_loss, log_prob)
 
         (_, (actor_loss, critic_loss, log_prob)), cotangents = jax.value_and_grad(

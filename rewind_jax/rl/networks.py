@@ -145,7 +145,7 @@ def policy_and_critics_apply(policy: "TanhGaussianPolicy", critic: CriticEnsembl
                              obs: jax.Array, action: jax.Array):
     """``policy.apply`` at obs and ``CriticEnsemble.apply`` of every tree in ``critic_trees`` at (obs, action),
     as ONE batched trunk pass over all their members (the policy is one more member): the same function, to
-    float rounding, in about a third of the kernels of separate passes. The policy's first kernel gets zero
+    float rounding, in fewer (larger) kernels than separate passes. The policy's first kernel gets zero
     rows for the action columns of the critics' input, so it still sees obs only.
 
     ``critic_trees``: CriticEnsemble parameter trees (any member counts); requires ``can_merge_passes``.
@@ -319,6 +319,12 @@ def sampled_target_q(key: jax.Array, actor: TrainState, target_params, sub_criti
     return next_q, mean, log_std, next_logp
 
 
+def td_loss(q: jax.Array, td_target: jax.Array, reduce: str = "mean") -> jax.Array:
+    """Squared TD error of Q (members, B) against ``td_target`` (B,); ``reduce`` as in ``td_regression``."""
+    se = (q - td_target[None]) ** 2
+    return se.mean(axis=1).sum() if reduce == "sum_members" else se.mean()
+
+
 def td_regression(critic: TrainState, target_params, obs, actions, td_target, tau: float, *,
                   reduce: str = "mean", rngs=None):
     """One gradient step of a critic ensemble towards ``td_target`` (B,), then the Polyak target update.
@@ -331,8 +337,7 @@ def td_regression(critic: TrainState, target_params, obs, actions, td_target, ta
 
     def loss_fn(params):
         q = critic.apply_fn({"params": params}, obs, actions, *extra, **({"rngs": rngs} if rngs else {}))
-        se = (q - td_target[None]) ** 2
-        return (se.mean(axis=1).sum() if reduce == "sum_members" else se.mean()), q
+        return td_loss(q, td_target, reduce), q
 
     (loss, q), g = jax.value_and_grad(loss_fn, has_aux=True)(critic.params)
     critic = critic.apply_gradients(grads=g)
