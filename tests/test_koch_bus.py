@@ -51,6 +51,36 @@ def test_sync_read_write_and_dynamics(sim, bus):
     assert res.ok and set(res.values) == {1, 2}
 
 
+def test_bulk_read_and_write_mix_registers_per_motor(sim, bus):
+    for i in range(1, 7):
+        sim.chain.motor(i).set_present(1500 + i)
+    sim.chain.motor(2).count = 0.0  # a negative Homing_Offset read back signed, next to unsigned positions
+    bus.write(2, "Homing_Offset", -77)
+    names = {1: "Present_Position", 2: "Homing_Offset", 3: "Return_Delay_Time", 6: "Present_Position"}
+    n = sim.chain.requests
+    assert bus.bulk_read_values(names) == {1: 1501, 2: -77, 3: 250, 6: 1506}
+    assert sim.chain.requests == n + 1 and sim.chain.log[-1] == P.BULK_READ  # one transaction for all four
+    # BULK WRITE: a different register (and size) per motor, in one packet, no reply
+    bus.bulk_write({1: ("LED", 1), 3: ("Return_Delay_Time", 9), 5: ("Homing_Offset", -5)})
+    assert [bus.read(1, "LED"), bus.read(3, "Return_Delay_Time"), bus.read(5, "Homing_Offset")] == [1, 9, -5]
+    assert sim.chain.log[-4:] == [P.BULK_WRITE, P.READ, P.READ, P.READ]
+    with pytest.raises(ValueError, match="read-only"):
+        bus.bulk_write({1: ("LED", 0), 2: ("Present_Position", 0)})
+    assert bus.read(1, "LED") == 1  # nothing of a refused BULK WRITE went out
+    with pytest.raises(KeyError, match="not on this bus"):
+        bus.bulk_read({9: "Present_Position"})
+    # faults as SYNC READ: a dropped reply is a per-id timeout, a retry asks only that id again
+    sim.chain.inject("drop", 1, ids=[3])
+    res = bus.bulk_read(names, retries=0)
+    assert set(res.values) == {1, 2, 6} and isinstance(res.errors[3], P.BusTimeout)
+    sim.chain.inject("drop", 1, ids=[6])
+    n = sim.chain.requests
+    assert bus.bulk_read_values(names, retries=1)[6] == 1506 and sim.chain.requests == n + 2
+    sim.chain.inject("bad_crc", 1, ids=[1])
+    with pytest.raises(P.CorruptReply):
+        bus.bulk_read_values(names, retries=0)
+
+
 def test_stuffed_position_read_over_pty(sim, bus):
     sim.chain.motor(2).set_present(0x00FDFFFF)
     assert bus.read(2, "Present_Position") == 0x00FDFFFF

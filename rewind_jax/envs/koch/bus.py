@@ -360,6 +360,21 @@ class DynamixelBus:
         """SYNC READ one register from ``ids`` (default: all); retries re-ask only the ids still missing."""
         ids = list(self.models) if ids is None else list(ids)
         r = self._common_register(name, ids)
+        return self._group_read({i: r for i in ids}, lambda todo: P.sync_read_packet(r.addr, r.size, todo),
+                                f"SYNC READ {name}", retries)
+
+    def bulk_read(self, names: dict[int, str], retries: int | None = None) -> SyncReadResult:
+        """BULK READ: a different register per motor in one transaction (``names`` id -> register name,
+        e.g. the grippers' Present_Current with the other joints' Present_Position); the result and the
+        retries are SYNC READ's (only the ids still missing are asked again)."""
+        regs = {i: self.register(i, n) for i, n in names.items()}
+        return self._group_read(regs, lambda todo: P.bulk_read_packet([(i, regs[i].addr, regs[i].size) for i in todo]),
+                                "BULK READ " + ", ".join(f"{i}:{n}" for i, n in names.items()), retries)
+
+    def _group_read(self, regs: dict[int, Register], packet, what: str, retries: int | None) -> SyncReadResult:
+        """One status per id of ``regs`` (id -> register) to ``packet(ids)``; the decoding and the retries of
+        SYNC READ and BULK READ (a Protocol error is final; timeouts and corrupt replies are asked again)."""
+        ids = list(regs)
         attempts = 1 + (self.config.retries if retries is None else retries)
         values: dict[int, int] = {}
         errors: dict[int, DynamixelError] = {}
@@ -370,15 +385,15 @@ class DynamixelBus:
                 if a:
                     self.stats.retries += 1
                 c0 = time.perf_counter()
-                pkt = P.sync_read_packet(r.addr, r.size, todo)
+                pkt = packet(todo)
                 self.stats.codec_s += time.perf_counter() - c0
-                got = self._transact(pkt, todo, f"SYNC READ {name}")
+                got = self._transact(pkt, todo, what)
                 c0 = time.perf_counter()
                 for i in todo:
-                    pk = got.get(i)
+                    pk, r = got.get(i), regs[i]
                     if isinstance(pk, P.Packet):
                         if pk.error_code:
-                            errors[i] = ProtocolError(i, pk.error_code, self.port_name, f"SYNC READ {name}")
+                            errors[i] = ProtocolError(i, pk.error_code, self.port_name, what)
                         elif len(pk.params) != r.size:
                             errors[i] = CorruptReply([i], self.port_name, f"{len(pk.params)} bytes, expected {r.size}")
                         else:
@@ -387,9 +402,9 @@ class DynamixelBus:
                             if pk.alert:
                                 alerts.add(i)
                     elif isinstance(pk, P.BadPacket):
-                        errors[i] = CorruptReply([i], self.port_name, f"{pk.reason} (SYNC READ {name})")
+                        errors[i] = CorruptReply([i], self.port_name, f"{pk.reason} ({what})")
                     else:
-                        errors[i] = BusTimeout([i], self.port_name, f"SYNC READ {name}")
+                        errors[i] = BusTimeout([i], self.port_name, what)
                 self.stats.codec_s += time.perf_counter() - c0
                 todo = [i for i in ids if i in errors and not isinstance(errors[i], ProtocolError)]
                 if not todo:
@@ -399,11 +414,17 @@ class DynamixelBus:
     def sync_read_values(self, name: str, ids=None, retries: int | None = None) -> dict[int, int]:
         """SYNC READ that raises on any missing id: BusTimeout (all missing ids), else the first error;
         and HardwareError (with addr 70 read back) for a motor whose Alert bit is set."""
-        res = self.sync_read(name, ids, retries)
+        return self._values_or_raise(self.sync_read(name, ids, retries), f"SYNC READ {name}")
+
+    def bulk_read_values(self, names: dict[int, str], retries: int | None = None) -> dict[int, int]:
+        """BULK READ that raises as ``sync_read_values`` does."""
+        return self._values_or_raise(self.bulk_read(names, retries), "BULK READ")
+
+    def _values_or_raise(self, res: SyncReadResult, what: str) -> dict[int, int]:
         if res.errors:
             timeouts = [i for i, e in res.errors.items() if isinstance(e, BusTimeout)]
             if timeouts:
-                raise BusTimeout(timeouts, self.port_name, f"SYNC READ {name}")
+                raise BusTimeout(timeouts, self.port_name, what)
             raise next(iter(res.errors.values()))
         if res.alerts:
             with self.lock:
@@ -422,6 +443,23 @@ class DynamixelBus:
         self.stats.codec_s += time.perf_counter() - c0
         with self.lock:
             self._transact(pkt, [], f"SYNC WRITE {name}")
+
+    def bulk_write(self, values: dict[int, tuple[str, int]]) -> None:
+        """BULK WRITE: a different register per motor in one packet (``values`` id -> (register name,
+        value)); no reply, as SYNC WRITE."""
+        if not values:
+            return
+        items = []
+        for i, (name, v) in values.items():
+            r = self.register(i, name)
+            if not r.writable:
+                raise ValueError(f"bus {self.port_name}: register {name!r} is read-only")
+            items.append((i, r.addr, P.int_to_bytes(v, r.size)))
+        c0 = time.perf_counter()
+        pkt = P.bulk_write_packet(items)
+        self.stats.codec_s += time.perf_counter() - c0
+        with self.lock:
+            self._transact(pkt, [], "BULK WRITE")
 
     def write_all(self, name: str, values: dict[int, int], retries: int | None = None) -> None:
         """Acknowledged WRITE per motor (configuration path: each write waits for its status)."""
