@@ -1,6 +1,7 @@
 """Arms against simulated leader and follower: normalisation, configure, calibrate, teleop, faults."""
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -198,3 +199,45 @@ def test_rate_counts_overruns():
     assert r.sleep() < 0 and r.overruns == 1
     now[0] += 0.01
     assert r.sleep() == pytest.approx(0.09)  # schedule restarted, no burst
+
+
+def test_arm_group_services_buses_concurrently_and_raises_after_all_finish():
+    import threading
+
+    with SimRig(["follower", "follower", "leader", "leader"]) as rig:
+        for n, ch in enumerate(rig.chains):  # before connecting, so the goals are the present positions
+            for i, m in ch.motors.items():
+                m.set_present(1500 + 100 * n + 10 * i)
+        arms = [_arm(k, p, name=f"{k}{n}") for n, (k, p) in enumerate(zip(rig.kinds, rig.ports))]
+        for a in arms:
+            a.connect()
+        seq, par = ArmGroup(arms, parallel=False), ArmGroup(arms)
+        prev, deadline = seq.read(), time.monotonic() + 5.0
+        while time.monotonic() < deadline:  # the leaders' grippers (torque on) settle at their trigger goal
+            time.sleep(0.05)
+            if np.array_equal(now := seq.read(), prev):
+                break
+            prev = now
+        np.testing.assert_array_equal(par.read(), seq.read())
+        assert par.read().shape == (24,)
+        # concurrency without timing: every arm's read waits at one barrier, which only opens when all
+        # four reads are in flight at once (sequential servicing would break it after its timeout)
+        barrier = [threading.Barrier(len(arms), timeout=5.0)]
+        reads = [a.read for a in arms]
+        for a, r in zip(arms, reads):
+            a.read = lambda retries=None, r=r: (barrier[0].wait(), r(retries))[1]
+        np.testing.assert_array_equal(par.read(), seq_values := np.concatenate([r() for r in reads]))
+        barrier[0] = threading.Barrier(len(arms), timeout=0.3)
+        with pytest.raises(threading.BrokenBarrierError):
+            ArmGroup(arms, parallel=False).read()  # the barrier is the test's teeth: sequential breaks it
+        for a, r in zip(arms, reads):
+            a.read = r
+        # an error of one arm is raised once every arm's transaction has ended, and its bus stays usable
+        rig.chains[1].inject("drop", 1, ids=[4])
+        with pytest.raises(P.BusTimeout) as e:
+            par.read(retries=0)
+        assert e.value.ids_missing == (4,) and not any(a.bus.lock.locked() for a in arms)
+        np.testing.assert_array_equal(par.read(), seq_values)
+        goal = par.read()
+        assert par.send(goal).shape == (24,)
+        par.close()

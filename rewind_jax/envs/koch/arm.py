@@ -9,6 +9,7 @@ calibrated tick range before the write (the only range limit in modes 4/5).
 from __future__ import annotations
 
 import atexit
+import concurrent.futures
 import dataclasses
 import logging
 import weakref
@@ -264,13 +265,18 @@ class Arm:
 class ArmGroup:
     """Several arms read and written as one concatenated vector, in the given order (left then right).
 
-    Positions and goals are (6 * n_arms,) float32.
+    Positions and goals are (6 * n_arms,) float32. Each arm has its own serial bus, so with ``parallel``
+    (the default) ``read`` and ``send`` service the buses at once, one thread per arm: a tick costs one bus's
+    wire + USB time instead of the sum over buses. An error of any arm is raised after every arm's
+    transaction has finished (the first arm's in group order), so no bus is left mid-transaction.
     """
 
-    def __init__(self, arms: list[Arm]):
+    def __init__(self, arms: list[Arm], parallel: bool = True):
         if not arms:
             raise ValueError("ArmGroup needs at least one arm")
         self.arms = list(arms)
+        self._pool = (concurrent.futures.ThreadPoolExecutor(len(self.arms), thread_name_prefix="koch-arm")
+                      if parallel and len(self.arms) > 1 else None)
 
     @property
     def dim(self) -> int:
@@ -281,19 +287,28 @@ class ArmGroup:
             a.connect(configure)
         return self
 
+    def _each(self, fn) -> list:
+        """``fn(k, arm)`` for every arm, concurrently when parallel; results in arm order."""
+        if self._pool is None:
+            return [fn(k, a) for k, a in enumerate(self.arms)]
+        futures = [self._pool.submit(fn, k, a) for k, a in enumerate(self.arms)]
+        concurrent.futures.wait(futures)
+        return [f.result() for f in futures]  # raises the first arm's error, in group order
+
     def read(self, retries: int | None = None) -> np.ndarray:
-        return np.concatenate([a.read(retries) for a in self.arms]).astype(np.float32)
+        return np.concatenate(self._each(lambda k, a: a.read(retries))).astype(np.float32)
 
     def send(self, goal: np.ndarray, present: np.ndarray | None = None) -> np.ndarray:
         goal = np.asarray(goal, np.float64)
         if goal.shape != (self.dim,):
             raise ValueError(f"goal: expected shape ({self.dim},) (6 joints x {len(self.arms)} arms), got {goal.shape}")
         n = len(JOINTS)
-        return np.concatenate([
-            a.send(goal[k * n:(k + 1) * n], None if present is None else present[k * n:(k + 1) * n])
-            for k, a in enumerate(self.arms)]).astype(np.float32)
+        return np.concatenate(self._each(lambda k, a: a.send(
+            goal[k * n:(k + 1) * n], None if present is None else present[k * n:(k + 1) * n]))).astype(np.float32)
 
     def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         errs = []
         for a in self.arms:
             try:

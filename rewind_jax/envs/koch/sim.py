@@ -477,7 +477,7 @@ class SimRig:
                     bus, tr = BusConfig(port=f"sim://{kind}/{side}", timeout_s=timeout_s), LoopbackTransport(ch)
                 out.append(Arm(ArmConfig(kind=kind, name=f"{side}_{kind}", bus=bus), calibration=dict(cal),
                                transport=tr))
-            return ArmGroup(out)
+            return ArmGroup(out, parallel=False)  # in-process servers: no wire time for threads to overlap
 
         try:
             self.followers = arms("follower", self.follower_chains)
