@@ -87,7 +87,8 @@ def main() -> None:
         "bench": "koch_bus",
         "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
                     "processor": platform.processor()},
-        "transport": "pty simulator thread in the same process, no baud emulation",
+        "transport": "pty simulator thread per bus in the same process; wire_* runs sleep byte_time_us per reply "
+                     "byte (no emulation of the request bytes or of USB latency), the others have none",
         "one_bus": loop(1, ticks),
         "four_buses_sequential": loop(4, ticks // 2),
         "four_buses_threads": loop(4, ticks // 2, threads=True),

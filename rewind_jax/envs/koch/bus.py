@@ -347,10 +347,13 @@ class DynamixelBus:
 
     def write(self, motor_id: int, name: str, value: int, retries: int | None = None) -> None:
         """WRITE one register by name and wait for its status packet."""
-        r = self.register(motor_id, name)
+        r = self._writable(self.register(motor_id, name), name)
+        self.write_raw(motor_id, r.addr, P.int_to_bytes(value, r.size), retries)
+
+    def _writable(self, r: Register, name: str) -> Register:
         if not r.writable:
             raise ValueError(f"bus {self.port_name}: register {name!r} is read-only")
-        self.write_raw(motor_id, r.addr, P.int_to_bytes(value, r.size), retries)
+        return r
 
     def reboot(self, motor_id: int, retries: int | None = None) -> None:
         """REBOOT: clears a latched hardware error; the motor comes back with RAM at defaults, torque off."""
@@ -435,31 +438,28 @@ class DynamixelBus:
         """SYNC WRITE one register to several motors (no reply)."""
         if not values:
             return
-        r = self._common_register(name, values)
-        if not r.writable:
-            raise ValueError(f"bus {self.port_name}: register {name!r} is read-only")
-        c0 = time.perf_counter()
-        pkt = P.sync_write_packet(r.addr, r.size, {i: P.int_to_bytes(v, r.size) for i, v in values.items()})
-        self.stats.codec_s += time.perf_counter() - c0
-        with self.lock:
-            self._transact(pkt, [], f"SYNC WRITE {name}")
+        r = self._writable(self._common_register(name, values), name)
+        self._send_no_reply(
+            lambda: P.sync_write_packet(r.addr, r.size, {i: P.int_to_bytes(v, r.size) for i, v in values.items()}),
+            f"SYNC WRITE {name}")
 
     def bulk_write(self, values: dict[int, tuple[str, int]]) -> None:
         """BULK WRITE: a different register per motor in one packet (``values`` id -> (register name,
         value)); no reply, as SYNC WRITE."""
         if not values:
             return
-        items = []
-        for i, (name, v) in values.items():
-            r = self.register(i, name)
-            if not r.writable:
-                raise ValueError(f"bus {self.port_name}: register {name!r} is read-only")
-            items.append((i, r.addr, P.int_to_bytes(v, r.size)))
+        regs = {i: self._writable(self.register(i, name), name) for i, (name, _) in values.items()}
+        self._send_no_reply(
+            lambda: P.bulk_write_packet([(i, r.addr, P.int_to_bytes(values[i][1], r.size)) for i, r in regs.items()]),
+            "BULK WRITE")
+
+    def _send_no_reply(self, build, what: str) -> None:
+        """Encode (timed as codec) and send a packet no motor answers (SYNC / BULK WRITE)."""
         c0 = time.perf_counter()
-        pkt = P.bulk_write_packet(items)
+        pkt = build()
         self.stats.codec_s += time.perf_counter() - c0
         with self.lock:
-            self._transact(pkt, [], "BULK WRITE")
+            self._transact(pkt, [], what)
 
     def write_all(self, name: str, values: dict[int, int], retries: int | None = None) -> None:
         """Acknowledged WRITE per motor (configuration path: each write waits for its status)."""
