@@ -17,12 +17,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from rewind_jax import files
 
 
 class CheckpointError(ValueError):
@@ -30,17 +31,8 @@ class CheckpointError(ValueError):
 
 
 def write_json_atomic(path: str, obj: Any) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=folder)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, sort_keys=True, default=_json_default)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """A run's JSON (config, best.json): sorted keys, dataclasses and arrays made plain."""
+    files.write_json_atomic(path, obj, default=_json_default)
 
 
 def _json_default(o):

@@ -34,6 +34,7 @@ import numpy as np
 from safetensors.numpy import save_file
 
 from rewind_jax.checkpoint import config_to_json
+from rewind_jax.files import write_atomic
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.model_folder import (CARD_FILE, CONFIG_FILE, FORMAT, FORMAT_VERSION, INSTRUCTIONS_FILE,
                                             WEIGHTS_FILE, WEIGHTS_FORMAT, ModelFolderError, flatten_params, sha256_file)
@@ -260,15 +261,7 @@ def write_release(model: RewardModel, out: str, *, overwrite: bool = False) -> s
     path = out if out.endswith(".pth") else os.path.join(out, "reward_model.pth")
     if os.path.exists(path) and not overwrite:
         raise ModelFolderError(f"{path}: already exists (pass --overwrite to replace it)")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".pth", dir=os.path.dirname(path))
-    os.close(fd)
-    try:
-        torch.save(release_checkpoint(model), tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    write_atomic(path, lambda tmp: torch.save(release_checkpoint(model), tmp))
     return path
 
 

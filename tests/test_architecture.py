@@ -2,7 +2,7 @@
 
 Floors, lowest first (a module may import its own floor and any lower one):
 
-    ground    rewind_jax, checkpoint, logging, parallel, distributed, pallas_triton
+    ground    rewind_jax, files, checkpoint, logging, parallel, distributed, pallas_triton
     world     envs/, koch/ (simulators and robots: they make raw episodes)
     data      data/ (episode and trajectory files, demo generation, dataset readers)
     encoders  encoders/ (frozen frame / text encoders, the encode step)
@@ -32,7 +32,7 @@ PACKAGE = os.path.join(ROOT, "rewind_jax")
 FLOORS = ("ground", "world", "data", "encoders", "reward", "rl", "eval", "recipes")
 ROOMS = {"envs": "world", "koch": "world", "data": "data", "encoders": "encoders", "reward": "reward",
          "rl": "rl", "eval": "eval", "recipes": "recipes", "serve": "recipes", "annotate": "recipes"}
-TOP_MODULES = {"checkpoint": "ground", "logging": "ground", "parallel": "ground", "distributed": "ground",
+TOP_MODULES = {"files": "ground", "checkpoint": "ground", "logging": "ground", "parallel": "ground", "distributed": "ground",
                "pallas_triton": "ground", "pipeline": "recipes", "koch_pipeline": "recipes", "export": "recipes",
                "fig5": "recipes"}
 CLI_MODULES = ("configs", "train", "eval")

@@ -34,4 +34,4 @@ from rewind_jax.annotate.cli import main  # noqa: F401
 from rewind_jax.annotate.dataset import (DatasetWriter, _hf_metadata, _write_row_group_per_episode,  # noqa: F401
                                          feature_stats)
 from rewind_jax.annotate.files import (PROGRESS_KEY, QUANTILES, REWARD_KEY, SCALAR_FEATURE, WORK_DIR,  # noqa: F401
-                                       AnnotateError, _glob, _read_json, _save_npy, _sha, _write_atomic, _write_json)
+                                       AnnotateError, _glob, _read_json, _save_npy, _sha, _write_json)

@@ -13,8 +13,9 @@ import numpy as np
 import pyarrow as pa
 
 from rewind_jax.annotate.dataset import DatasetWriter
-from rewind_jax.annotate.files import WORK_DIR, AnnotateError, _save_npy, _sha, _write_atomic, _write_json
+from rewind_jax.annotate.files import WORK_DIR, AnnotateError, _save_npy, _sha, _write_json
 from rewind_jax.data import lerobot as lr
+from rewind_jax.files import write_atomic
 from rewind_jax.reward.handle import ModelFolderError, RewardModel
 
 
@@ -183,7 +184,7 @@ class Annotator(DatasetWriter):
                 emb = self.episode_embeddings(i, table)
                 _, text = self.episode_text(i)
                 prog = self.model.progress(emb, text)
-                _write_atomic(path, lambda tmp, p=prog: _save_npy(tmp, p))
+                write_atomic(path, lambda tmp, p=prog: _save_npy(tmp, p))
                 self.report["computed"] += 1
             if bar is not None:
                 bar.update(1)

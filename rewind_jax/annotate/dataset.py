@@ -15,8 +15,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from rewind_jax.annotate.files import (PROGRESS_KEY, QUANTILES, REWARD_KEY, SCALAR_FEATURE, WORK_DIR, AnnotateError,
-                                       _glob, _read_json, _write_atomic, _write_json)
+                                       _glob, _read_json, _write_json)
 from rewind_jax.data import lerobot as lr
+from rewind_jax.files import write_atomic
 
 
 def feature_stats(x: np.ndarray, quantiles: bool) -> dict[str, list]:
@@ -84,7 +85,7 @@ class DatasetWriter:
                 if os.path.exists(dst) and os.path.getsize(dst) == os.path.getsize(src) \
                         and os.path.getmtime(dst) == os.path.getmtime(src):
                     continue  # copied by an earlier, interrupted assembly
-                _write_atomic(dst, lambda tmp, s=src: shutil.copy2(s, tmp))
+                write_atomic(dst, lambda tmp, s=src: shutil.copy2(s, tmp))
 
     def _write_data_file(self, rel: str, labels: dict) -> None:
         src = os.path.join(self.root, rel)
@@ -112,9 +113,9 @@ class DatasetWriter:
         t = t.replace_schema_metadata(_hf_metadata(t.schema.metadata, (REWARD_KEY, PROGRESS_KEY)))
         dst = os.path.join(self.out, rel)
         if self.version.startswith("v3"):
-            _write_atomic(dst, lambda tmp: _write_row_group_per_episode(t, tmp))
+            write_atomic(dst, lambda tmp: _write_row_group_per_episode(t, tmp))
         else:
-            _write_atomic(dst, lambda tmp: pq.write_table(t, tmp))
+            write_atomic(dst, lambda tmp: pq.write_table(t, tmp))
 
     def _input_has_quantiles(self) -> bool:
         stats = _read_json(os.path.join(self.root, "meta", "stats.json"), missing_ok=True) or {}
@@ -136,7 +137,7 @@ class DatasetWriter:
             with open(tmp, "w") as f:
                 f.write(text)
 
-        _write_atomic(os.path.join(self.out, "meta", "episodes_stats.jsonl"), w)
+        write_atomic(os.path.join(self.out, "meta", "episodes_stats.jsonl"), w)
 
     def _write_stats(self, total: dict, required: bool) -> None:
         src = os.path.join(self.root, "meta", "stats.json")
@@ -163,7 +164,7 @@ class DatasetWriter:
         t = t.replace_schema_metadata(_hf_metadata(t.schema.metadata, (), drop=drop,
                                                    sequences=[c for c in t.column_names if c.startswith("stats/")
                                                               and c.split("/")[1] in (REWARD_KEY, PROGRESS_KEY)]))
-        _write_atomic(os.path.join(self.out, rel), lambda tmp: pq.write_table(t, tmp))
+        write_atomic(os.path.join(self.out, rel), lambda tmp: pq.write_table(t, tmp))
 
 
 def _hf_metadata(meta: dict | None, scalars: Sequence[str], drop: Sequence[str] = (),

@@ -4,14 +4,13 @@ of it makes (each file written under a temporary name and renamed into place).""
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import tempfile
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from rewind_jax.data import lerobot as lr
+from rewind_jax.files import write_json_atomic
 
 REWARD_KEY = "next.reward"
 PROGRESS_KEY = "observation.progress"
@@ -24,25 +23,8 @@ class AnnotateError(ValueError):
     """Inputs that cannot be annotated as asked; the message names the file, flag or field."""
 
 
-def _write_atomic(path: str, write: Callable[[str], None]) -> None:
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=os.path.splitext(path)[1], dir=os.path.dirname(path))
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def _write_json(path: str, obj: Any, indent: int | None = 4) -> None:
-    def w(tmp):
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=indent, ensure_ascii=False)
-            f.write("\n")
-
-    _write_atomic(path, w)
+    write_json_atomic(path, obj, indent=indent, sort_keys=False, ensure_ascii=False)
 
 
 def _sha(data: bytes) -> str:

@@ -29,11 +29,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from typing import Mapping, Sequence
 
 import h5py
 import numpy as np
+
+from rewind_jax.files import atomic_path
 
 FORMAT = "rewind-trajectories"
 VERSION = 1
@@ -365,32 +366,22 @@ class TrajectoryStore:
     # -- I/O --------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
         """Write atomically (temp file in the same folder, then rename)."""
-        path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        os.makedirs(folder, exist_ok=True)
         md = {**self.metadata, "frame_dim": self.frame_dim, "text_dim": self.text_dim,
               "frame_dtype": self.frames.dtype.name}
-        fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".h5", dir=folder)
-        os.close(fd)
-        try:
-            with h5py.File(tmp, "w") as f:
-                f.attrs["format"] = FORMAT
-                f.attrs["version"] = VERSION
-                f.attrs["metadata"] = json.dumps(md, sort_keys=True)
-                f.create_dataset("frames", data=self.frames, chunks=True)  # in the store's own frame dtype
-                for name in ("offsets", "lengths", "traj_task", "instructions", "instr_start",
-                             "instr_count", "heldout_start", "heldout_count"):
+        with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT
+            f.attrs["version"] = VERSION
+            f.attrs["metadata"] = json.dumps(md, sort_keys=True)
+            f.create_dataset("frames", data=self.frames, chunks=True)  # in the store's own frame dtype
+            for name in ("offsets", "lengths", "traj_task", "instructions", "instr_start",
+                         "instr_count", "heldout_start", "heldout_count"):
+                f.create_dataset(name, data=getattr(self, name))
+            str_dt = h5py.string_dtype()
+            for name in ("outcomes", "task_names", "instruction_texts"):
+                f.create_dataset(name, data=np.array(getattr(self, name), dtype=object), dtype=str_dt)
+            for name in ("proprio", "actions"):
+                if getattr(self, name) is not None:
                     f.create_dataset(name, data=getattr(self, name))
-                str_dt = h5py.string_dtype()
-                for name in ("outcomes", "task_names", "instruction_texts"):
-                    f.create_dataset(name, data=np.array(getattr(self, name), dtype=object), dtype=str_dt)
-                for name in ("proprio", "actions"):
-                    if getattr(self, name) is not None:
-                        f.create_dataset(name, data=getattr(self, name))
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "TrajectoryStore":

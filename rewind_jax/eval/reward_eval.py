@@ -19,14 +19,13 @@ Numbers from a reward run say which checkpoint made them: ``reward_report`` puts
 
 from __future__ import annotations
 
-import json
 import os
-import tempfile
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
 from rewind_jax.eval import plots
+from rewind_jax.files import write_json_atomic
 from rewind_jax.reward import metrics as M
 
 SCHEMA = "rewind-reward-metrics/1"
@@ -336,14 +335,7 @@ def write_metrics(metrics: Mapping, out_dir, name: str = "metrics.json") -> dict
 
 def _dump_atomic(path: str, obj, indent: int | None = None) -> None:
     """JSON into ``path`` through a temp file in the same folder: a failed write keeps the old file."""
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".json", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=indent, sort_keys=False)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    write_json_atomic(path, obj, indent=indent, sort_keys=False, newline=False)
 
 
 def write_figures(metrics: Mapping, out_dir, prefix: str = "", max_curves: int = 40, ncols: int = 5,

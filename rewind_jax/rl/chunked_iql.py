@@ -8,7 +8,7 @@ The same update order as rl/iql.py, on chunk actions:
    action is the chunk of the next H dataset actions starting at that step, as in the online phase);
 4. Polyak averaging of the target critics.
 
-Networks are rl/chunked.py's (``ChunkedPolicy``, ``ChunkCriticEnsemble``) plus ``ChunkValue``, a
+Networks are rl/chunked_networks.py's (``ChunkedPolicy``, ``ChunkCriticEnsemble``) plus ``ChunkValue``, a
 1-layer transformer encoder over the input tokens with a readout token (LayerNorm, like the critics),
 so the trained actor and critics start ``chunked.create`` (KL-regularised online SAC) unchanged.
 
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax.training.train_state import TrainState
 
-from rewind_jax.rl import chunked
+from rewind_jax.rl import chunked_networks as cnets
 from rewind_jax.rl import networks as nets
 from rewind_jax.rl.iql import expectile_loss
 
@@ -82,10 +82,10 @@ class ChunkValue(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
         batch = obs.shape[:-1]
-        x = chunked.InputTokens(self.token_dims, self.d_model, name="inputs")(obs)
+        x = cnets.InputTokens(self.token_dims, self.d_model, name="inputs")(obs)
         readout = self.param("readout", nn.initializers.normal(0.02), (1, self.d_model))
         x = jnp.concatenate([x, jnp.broadcast_to(readout, batch + readout.shape)], axis=-2)
-        x = chunked.EncoderLayer(self.d_model, self.num_heads, self.ff_dim, layer_norm=True, name="encoder")(x)
+        x = cnets.EncoderLayer(self.d_model, self.num_heads, self.ff_dim, layer_norm=True, name="encoder")(x)
         x = nn.LayerNorm(name="norm_out")(x[..., -1, :])
         return nn.Dense(1, name="head")(x)[..., 0]
 
@@ -98,19 +98,19 @@ class ChunkedIQLState(flax.struct.PyTreeNode):
     value: TrainState
     target_critic_params: Any
     step: jax.Array
-    config: chunked.ChunkedConfig = flax.struct.field(pytree_node=False)
+    config: cnets.ChunkedConfig = flax.struct.field(pytree_node=False)
     iql: ChunkedIQLConfig = flax.struct.field(pytree_node=False)
 
 
 @functools.lru_cache(maxsize=16)
-def _modules(cfg: chunked.ChunkedConfig, lr: float):
+def _modules(cfg: cnets.ChunkedConfig, lr: float):
     # same objects for equal configs, so update_n compiles once per architecture (TrainState metadata)
-    return (chunked.policy_module(cfg), chunked.critic_module(cfg, cfg.num_critics),
+    return (cnets.policy_module(cfg), cnets.critic_module(cfg, cfg.num_critics),
             ChunkValue(cfg.token_dims, cfg.d_model, cfg.num_heads, cfg.ff_dim), nets.cached_adam(lr))
 
 
 @functools.lru_cache(maxsize=8)
-def _init_fn(cfg: chunked.ChunkedConfig, lr: float):
+def _init_fn(cfg: cnets.ChunkedConfig, lr: float):
     actor, critic, value, _ = _modules(cfg, lr)
 
     def init(key):
@@ -122,7 +122,7 @@ def _init_fn(cfg: chunked.ChunkedConfig, lr: float):
     return jax.jit(init)
 
 
-def create(key: jax.Array, cfg: chunked.ChunkedConfig = chunked.ChunkedConfig(),
+def create(key: jax.Array, cfg: cnets.ChunkedConfig = cnets.ChunkedConfig(),
            iql_cfg: ChunkedIQLConfig = ChunkedIQLConfig()) -> ChunkedIQLState:
     """Fresh state: actor / critic ensemble (cfg.num_critics) / value for obs (cfg.obs_dim,)."""
     actor, critic, value, tx = _modules(cfg, iql_cfg.lr)
@@ -140,7 +140,7 @@ def _update(state: ChunkedIQLState, key: jax.Array, batch: dict) -> tuple[Chunke
     k_sub = key
     obs, actions = batch["obs"], batch["actions"]
     sub = nets.subsample_members(k_sub, state.target_critic_params, cfg.num_critics, cfg.critics_sampled)
-    target_q = chunked.critic_module(cfg, cfg.critics_sampled).apply({"params": sub}, obs, actions).min(axis=0)
+    target_q = cnets.critic_module(cfg, cfg.critics_sampled).apply({"params": sub}, obs, actions).min(axis=0)
 
     def value_loss_fn(params):
         v = state.value.apply_fn({"params": params}, obs)
@@ -176,7 +176,7 @@ actions (B, H * A), rewards, dones (B,), next_obs (B, O). Jitted; ``state`` is d
 is per chunk step (nats / H)."""
 
 
-def validate_dataset(data: dict, cfg: chunked.ChunkedConfig) -> int:
+def validate_dataset(data: dict, cfg: cnets.ChunkedConfig) -> int:
     """Check keys, shapes and dtypes of a chunked dataset dict against ``cfg``; return N."""
     missing = [k for k in BASE_KEYS if k not in data]
     if "actions" not in data and not ("step_actions" in data and "chunk_rows" in data):
@@ -272,4 +272,4 @@ def materialize_chunks(data: dict) -> np.ndarray:
 
 def deterministic_chunks(state: ChunkedIQLState, obs: jax.Array) -> jax.Array:
     """tanh(mean) chunks (B, H, A) of the current actor."""
-    return chunked.deterministic_chunks(state.config, state.actor.params, obs)
+    return cnets.deterministic_chunks(state.config, state.actor.params, obs)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from typing import Literal
 
 import h5py
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rewind_jax.data.store import TrajectoryStore
+from rewind_jax.files import atomic_path
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.labeling import action_rewards
 from rewind_jax.rl.chunking import chunk_transitions
@@ -169,21 +169,12 @@ def label_store(reward: RewardModel | None, store: TrajectoryStore, cfg: LabelCo
 # -- the transitions file ------------------------------------------------------------------------------
 def save_transitions(path: str, arrays: dict[str, np.ndarray], info: dict) -> None:
     """Write atomically; ``info`` (JSON) should say which reward checkpoint made the labels."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=".h5", dir=folder)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["version"] = VERSION
-            f.attrs["info"] = json.dumps(info, sort_keys=True, default=str)
-            for k, v in arrays.items():
-                f.create_dataset(k, data=v)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["version"] = VERSION
+        f.attrs["info"] = json.dumps(info, sort_keys=True, default=str)
+        for k, v in arrays.items():
+            f.create_dataset(k, data=v)
 
 
 def _check_format(f, path: str) -> None:

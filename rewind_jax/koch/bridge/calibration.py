@@ -16,6 +16,8 @@ import threading
 import time
 from typing import Callable
 
+from rewind_jax.files import write_json_atomic
+
 FORMAT = "rewind-koch-calibration"
 VERSION = 1
 FULL_TURN_JOINTS = ("shoulder_pan", "wrist_roll")  # continuous joints: range 0..4095, not swept
@@ -58,11 +60,7 @@ def save_calibration(path: str | os.PathLike, cal: Calibration, arm_kind: str = 
     path = os.fspath(path)
     doc = {"format": FORMAT, "version": VERSION, "arm": arm_kind,
            "motors": {n: dataclasses.asdict(c) for n, c in cal.items()}}
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=2)
-    os.replace(tmp, path)
+    write_json_atomic(path, doc, sort_keys=False, newline=False)
 
 
 def load_calibration(path: str | os.PathLike, joints=None) -> Calibration:

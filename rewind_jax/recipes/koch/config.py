@@ -1,6 +1,7 @@
 """The Koch recipe's own config sections: the rig and its demos (``robot``), the offline loop
 (``koch_offline``) and the online loop (``koch_online``). The chunked networks are ``chunked`` /
-``chunked_iql`` (rl/chunked.py, rl/chunked_iql.py); the reward model's sections are shared with MetaWorld.
+``chunked_iql`` (rl/chunked_networks.py, rl/chunked.py, rl/chunked_iql.py); the reward model's sections
+are shared with MetaWorld.
 
 The success bonus is one field, ``koch_offline.label.success_bonus``: it labels the demos, is recorded with
 the labelled transitions (``<offline run>/transitions.h5``) and the online phase adds the same field on a

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from rewind_jax.checkpoint import (CheckpointError, RunCheckpoints, config_from_json, config_to_json, read_config,
                                    refuse_existing_run)
-from rewind_jax.rl import chunked, chunked_iql
+from rewind_jax.rl import chunked_iql, chunked_networks
 from rewind_jax.rl.offline_loop import run_updates
 from rewind_jax.recipes.koch.config import RobotConfig
 from rewind_jax.recipes.koch.labels import offline_dataset
@@ -22,7 +22,7 @@ def token_dims_for(robot: RobotConfig, model_cfg) -> tuple[int, ...]:
     return (model_cfg.text_dim,) + (model_cfg.frame_dim,) * len(robot.views) + (12,)
 
 
-def check_chunked(cfg) -> chunked.ChunkedConfig:
+def check_chunked(cfg) -> chunked_networks.ChunkedConfig:
     want = token_dims_for(cfg.robot, cfg.model)
     c = cfg.chunked
     if tuple(c.token_dims) != want:
@@ -67,7 +67,7 @@ def load_offline(run_dir: str):
     rc = read_config(run_dir)
     if "chunked" not in rc or "chunked_iql" not in rc:
         raise CheckpointError(f"{run_dir}/config.json: no 'chunked' / 'chunked_iql' section — not a koch offline run")
-    ccfg = config_from_json(chunked.ChunkedConfig, rc["chunked"], f"{run_dir}/config.json: chunked")
+    ccfg = config_from_json(chunked_networks.ChunkedConfig, rc["chunked"], f"{run_dir}/config.json: chunked")
     hp = config_from_json(chunked_iql.ChunkedIQLConfig, rc["chunked_iql"], f"{run_dir}/config.json: chunked_iql")
     target = {"iql": chunked_iql.create(jax.random.PRNGKey(0), ccfg, hp), "rng": jax.random.PRNGKey(0)}
     ck = RunCheckpoints(run_dir)

@@ -1,0 +1,54 @@
+"""Atomic file writes: a file is either its old self or its whole new self, never half-written.
+
+Every writer in the package (stores, labelled transitions, run configs and metrics, reports, model folders,
+calibrations) goes through :func:`atomic_path`: it hands out a temporary name in the target's own folder (so
+the final rename stays on one file system), renames it onto the target when the block ends cleanly, and
+removes it when the block raises, leaving the old file untouched. Ground floor: imports nothing of the
+package.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from typing import Any, Callable, Iterator
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[str]:
+    """Yield a temporary path beside ``path``; on a clean exit it replaces ``path``, on an error it is removed.
+
+    ``suffix`` (default: ``path``'s own extension) ends the temporary name, for libraries that choose a
+    format by extension. The folder is created if missing.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=os.path.splitext(path)[1] if suffix is None else suffix,
+                               dir=folder)
+    os.close(fd)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_atomic(path: str | os.PathLike, write: Callable[[str], Any], suffix: str | None = None) -> None:
+    """``write(tmp)`` fills a temporary file, which then replaces ``path`` (see :func:`atomic_path`)."""
+    with atomic_path(path, suffix) as tmp:
+        write(tmp)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None = 2, sort_keys: bool = True,
+                      default: Callable[[Any], Any] | None = None, ensure_ascii: bool = True,
+                      newline: bool = True) -> None:
+    """``obj`` as JSON into ``path`` atomically (``json.dump``'s options; ``newline`` ends the file with one)."""
+    with atomic_path(path, ".json") as tmp:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=indent, sort_keys=sort_keys, default=default, ensure_ascii=ensure_ascii)
+            if newline:
+                f.write("\n")
