@@ -20,7 +20,7 @@ import json
 import os
 import sys
 import time
-from typing import Any, Literal, Mapping
+from typing import Any, Literal
 
 import flax
 import jax
@@ -275,15 +275,15 @@ def _has_checkpoint(out_dir: str) -> bool:
 def train_reward(model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig, train_cfg: RewardTrainConfig,
                  target: TrajectoryStore, out_dir: str, *, oxe: TrajectoryStore | None = None,
                  eval_store: TrajectoryStore | None = None, val_store: TrajectoryStore | None = None,
-                 resume: bool = False, run_config: dict | None = None, log_backend: str = "none",
-                 progress: bool = True, stop_after: int | None = None) -> dict:
+                 resume: bool = False, run_config: dict | None = None, ignore_on_resume: tuple[str, ...] = (),
+                 log_backend: str = "none", progress: bool = True, stop_after: int | None = None) -> dict:
     """The reward phase: train, evaluate every ``eval_every`` steps, keep the last and best checkpoints.
 
     Validation: ``val_store`` if given, else ``validation_split(target, train_cfg.val_holdout,
     train_cfg.seed)`` (its held-out demos are removed from the training data). 'best' is the checkpoint
     with the best ``train_cfg.best_metric`` on it; ``eval_store`` (e.g. unseen tasks) is only logged.
     ``run_config`` (JSON dict) is stored in ``out_dir/config.json`` with the split's description under
-    "validation"; a resumed run must match it. A folder without any checkpoint (an attempt that failed
+    "validation"; a resumed run must match it (but for the fields ``ignore_on_resume`` prefixes). A folder without any checkpoint (an attempt that failed
     before its first one) is not bound to its config.json: the run starts afresh there. ``stop_after``
     ends the loop early at that step (used to test kill-and-resume). Returns a summary.
     """
@@ -337,7 +337,8 @@ def train_reward(model_cfg: RewardModelConfig, sampler_cfg: ClipSamplerConfig, t
         print(f"[reward] {cfg_path}: from an attempt without any checkpoint; replaced by this run's config",
               file=sys.stderr)
         os.replace(cfg_path, cfg_path + ".attempt")
-    ckpt = RunCheckpoints(out_dir, run_config, ignore_on_resume=("resume", "reward.steps_per_call", "reward.attention"))
+    ckpt = RunCheckpoints(out_dir, run_config,
+                          ignore_on_resume=("resume", "reward.steps_per_call", "reward.attention") + tuple(ignore_on_resume))
     if os.path.exists(cfg_path + ".attempt"):
         os.remove(cfg_path + ".attempt")
     state = trainer.init_state()

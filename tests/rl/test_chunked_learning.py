@@ -1,5 +1,5 @@
 """Chunked RL still learns: IQL uses the per-row chunk discounts (known answer), and SAC over flattened
-3-step action chunks executed open loop learns tests/test_sac.py's point-mass reach."""
+3-step action chunks executed open loop learns tests/rl/test_sac.py's point-mass reach."""
 
 import functools
 
@@ -26,7 +26,7 @@ def test_iql_uses_per_row_discounts():
     np.testing.assert_allclose(np.asarray(q), [1.25, 1.0], atol=0.08)  # with gamma it would be 1.9
 
 
-# -- chunked SAC learns the point-mass reach of tests/test_sac.py ----------------------------------
+# -- chunked SAC learns the point-mass reach of tests/rl/test_sac.py ----------------------------------
 
 T, NE, O_PM, A_PM, CH = 15, 8, 4, 2, 3  # horizon, envs, obs [pos, goal], action (velocity), chunk length
 WARM, ITERS = 20, 120  # chunk decisions per env before updates, then decisions with CH SAC updates each

@@ -27,7 +27,7 @@ model on every prefix plus the bonus on success, 50/25/25 offline / failure / su
 from __future__ import annotations
 
 from rewind_jax.recipes import Recipe
-from rewind_jax.recipes.koch.config import KochOfflineConfig, KochOnlineConfig, RobotConfig
+from rewind_jax.recipes.koch.config import READS, KochOfflineConfig, KochOnlineConfig, RobotConfig
 from rewind_jax.recipes.koch.data import (encoded_stores, ensure_demos, frame_encoder, from_unit, sim_config, subset,
                                           to_unit, views_as_videos)
 from rewind_jax.recipes.koch.env import make_env
@@ -40,11 +40,6 @@ __all__ = ["KochOfflineConfig", "KochOnlineConfig", "RobotConfig", "RECIPE", "RE
            "encoded_stores", "ensure_demos", "frame_encoder", "from_unit", "label_demos", "load_offline",
            "load_transitions", "make_env", "offline_dataset", "run_offline", "run_online", "run_reward",
            "sim_config", "subset", "to_unit", "token_dims_for", "views_as_videos", "TRANSITIONS"]
-
-READS = ("out", "resume", "log_backend", "progress", "reward_ckpt", "offline_ckpt",
-         "model", "sampler", "reward", "robot", "chunked", "chunked_iql", "koch_offline", "koch_online")
-"""The config sections the Koch recipe reads: the reward model's (shared with MetaWorld) and its own; never
-data, iql, offline, sac, online or env (the MetaWorld recipe's)."""
 
 RECIPE = Recipe(
     name="koch", command="python train.py --phase reward|offline|online",

@@ -6,6 +6,11 @@ are shared with MetaWorld.
 The success bonus is one field, ``koch_offline.label.success_bonus``: it labels the demos, is recorded with
 the labelled transitions (``<offline run>/transitions.h5``) and the online phase adds the same field on a
 successful rollout after checking it against the recorded one (rl/labels.check_success_bonus).
+
+A Koch run folder's ``config.json`` holds only the sections the recipe reads (``READS``, :func:`run_config`);
+the MetaWorld sections of the shared config are neither written there nor compared on resume
+(:func:`unread_on_resume`), so folders written before (with the old ``offline`` / ``iql`` values of
+``--preset koch``) resume too.
 """
 
 from __future__ import annotations
@@ -13,7 +18,27 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from rewind_jax.checkpoint import config_to_json
 from rewind_jax.rl.labels import LabelConfig
+
+READS = ("out", "resume", "log_backend", "progress", "reward_ckpt", "offline_ckpt",
+         "model", "sampler", "reward", "robot", "chunked", "chunked_iql", "koch_offline", "koch_online")
+"""The config sections the Koch recipe reads: the reward model's (shared with MetaWorld) and its own; never
+data, iql, offline, sac, online or env (the MetaWorld recipe's)."""
+NAMES = ("phase", "preset")
+"""Top-level fields a run folder records besides READS (which phase and preset made it)."""
+
+
+def run_config(cfg) -> dict:
+    """The JSON config a Koch phase writes to (and compares with) its run folder: READS and NAMES only."""
+    return {k: v for k, v in config_to_json(cfg).items() if k in READS or k in NAMES}
+
+
+def unread_on_resume(cfg) -> tuple[str, ...]:
+    """``ignore_on_resume`` prefixes for every field of ``cfg`` outside READS and NAMES: a folder that
+    recorded them (written before :func:`run_config`) is compared on what the recipe reads alone."""
+    return tuple(p for f in dataclasses.fields(cfg) if f.name not in READS and f.name not in NAMES
+                 for p in (f"{f.name}.", f"{f.name}:"))
 
 
 @dataclasses.dataclass(frozen=True)

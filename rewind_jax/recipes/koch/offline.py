@@ -10,11 +10,11 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from rewind_jax.checkpoint import (CheckpointError, RunCheckpoints, config_from_json, config_to_json, read_config,
+from rewind_jax.checkpoint import (CheckpointError, RunCheckpoints, config_from_json, read_config,
                                    refuse_existing_run)
 from rewind_jax.rl import chunked_iql, chunked_networks
 from rewind_jax.rl.offline_loop import run_updates
-from rewind_jax.recipes.koch.config import RobotConfig
+from rewind_jax.recipes.koch.config import RobotConfig, run_config as koch_run_config, unread_on_resume
 from rewind_jax.recipes.koch.labels import offline_dataset
 
 
@@ -47,9 +47,9 @@ def run_offline(cfg) -> dict:
         print(f"[koch offline] step {step}/{oc.steps} " + " ".join(f"{k_}={v:.4g}" for k_, v in last.items()),
               file=sys.stderr)
 
-    return run_updates(out, config_to_json(cfg), lambda key: chunked_iql.create(key, ccfg, hp),
-                       lambda state, key, n: chunked_iql.update_n(state, key, dev, n), oc,
-                       resume=cfg.resume, ignore_on_resume=("resume", "koch_offline.updates_per_call"),
+    return run_updates(out, koch_run_config(cfg), lambda key: chunked_iql.create(key, ccfg, hp),
+                       lambda state, key, n: chunked_iql.update_n(state, key, dev, n), oc, resume=cfg.resume,
+                       ignore_on_resume=("resume", "koch_offline.updates_per_call") + unread_on_resume(cfg),
                        phase="koch_offline", log_backend=cfg.log_backend, on_log=show,
                        summary={"num_transitions": int(len(data["rewards"]))})
 

@@ -17,13 +17,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rewind_jax.checkpoint import RunCheckpoints, config_to_json, refuse_existing_run
+from rewind_jax.checkpoint import RunCheckpoints, refuse_existing_run
 from rewind_jax.logging import MetricsLogger
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.labeling import action_rewards
 from rewind_jax.rl import chunked, chunked_iql, chunking, replay
 from rewind_jax.rl import networks as nets
 from rewind_jax.rl.learner import Learner, act_while_learning
+from rewind_jax.recipes.koch.config import run_config as koch_run_config, unread_on_resume
 from rewind_jax.recipes.koch.data import encoded_stores, frame_encoder, from_unit, to_unit
 from rewind_jax.recipes.koch.env import make_env
 from rewind_jax.recipes.koch.labels import check_bonus, load_transitions, transitions_path
@@ -84,9 +85,10 @@ def run_online(cfg) -> dict:
     views = robot.views
     horizon = oc.max_episode_steps
     cap = oc.replay_capacity or oc.env_steps
-    run_config = config_to_json(cfg)
+    run_config = koch_run_config(cfg)
     run_config.update(reward_ckpt=os.path.abspath(reward_ckpt), offline_ckpt=os.path.abspath(offline_ckpt))
-    ckpt = RunCheckpoints(out, run_config, ignore_on_resume=("resume", "koch_online.env_steps"))
+    ckpt = RunCheckpoints(out, run_config,
+                          ignore_on_resume=("resume", "koch_online.env_steps") + unread_on_resume(cfg))
     k0, k_run = jax.random.split(jax.random.PRNGKey(oc.seed))
     sac = chunked.create(k0, ccfg, actor_params=iql_state.actor.params, critic_params=iql_state.critic.params,
                          target_critic_params=iql_state.target_critic_params)

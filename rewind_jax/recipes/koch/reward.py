@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import sys
 
-from rewind_jax.checkpoint import config_to_json
 from rewind_jax.reward.trainer import train_reward
+from rewind_jax.recipes.koch.config import run_config as koch_run_config, unread_on_resume
 from rewind_jax.recipes.koch.data import encoded_stores, views_as_videos
 
 
@@ -24,7 +24,8 @@ def run_reward(cfg) -> dict:
           f"eval {0 if eval_store is None else eval_store.num_trajectories}", file=sys.stderr)
     # the held-out demos of the training tasks are the validation split that selects 'best'
     return train_reward(cfg.model, cfg.sampler, cfg.reward, train, cfg.out, val_store=eval_store, resume=cfg.resume,
-                        run_config=config_to_json(cfg), log_backend=cfg.log_backend, progress=cfg.progress)
+                        run_config=koch_run_config(cfg), ignore_on_resume=unread_on_resume(cfg),
+                        log_backend=cfg.log_backend, progress=cfg.progress)
 
 
 def _check_reward_dims(model_cfg, store) -> None:

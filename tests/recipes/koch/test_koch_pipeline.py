@@ -77,6 +77,11 @@ def test_koch_sim_pipeline_reward_offline_online_and_resume(tmp_path):
     assert "[koch online] rollout 0:" in p.stderr and "[koch online] learner round 1:" in p.stderr
     # resume continued from the checkpoint (240 steps, 3 rollouts of 80) to 320 with one more rollout
     assert resumed["env_steps"] == 320 and resumed["rollouts"] == 1
+    # every phase's folder records the sections the Koch recipe reads, none of MetaWorld's
+    for phase in ("reward", "offline", "online"):
+        saved = json.load(open(f"{out}/{phase}/config.json"))
+        assert not {"data", "iql", "offline", "sac", "online", "env"} & set(saved), (phase, sorted(saved))
+        assert saved["phase"] == phase and "koch_offline" in saved
 
 
 def test_koch_sim_dinov2_views_reward_and_offline(tmp_path):

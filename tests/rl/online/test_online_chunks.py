@@ -2,7 +2,7 @@
 (executed actions, discounted chunk rewards, gamma^h discounts), open-loop execution of the pre-trained
 actor's sampled chunks, the 50/25/25 batch mix, resume == uninterrupted, offline/online mismatch refused.
 
-Same set-up as tests/test_online.py: tiny networks, the state encoder (state-pad-64), render=False, and
+Same set-up as tests/rl/online/test_online.py: tiny networks, the state encoder (state-pad-64), render=False, and
 reward / offline run folders written directly in the on-disk format.
 """
 

@@ -1,5 +1,5 @@
 """Online phase with action chunks executed by temporal ensembling (chunk_execution='ensemble') on MetaWorld
-reach; set-up as in tests/test_online_chunks.py (its helpers)."""
+reach; set-up as in tests/rl/online/test_online_chunks.py (its helpers)."""
 
 import dataclasses
 import os
