@@ -323,9 +323,15 @@ def _unfinished_population(p_dir: str) -> list[str] | None:
     runs, env_steps = cfg["population"].get("runs"), (cfg.get("online") or {}).get("env_steps")
     if not isinstance(runs, list) or not isinstance(env_steps, int):
         return None
-    last = os.path.join(p_dir, "checkpoints", "last")
+    last = _last_checkpoint(p_dir)
+    return None if last is not None and last >= env_steps else [r["name"] for r in runs]
+
+
+def _last_checkpoint(folder: str) -> int | None:
+    """The step of a run or population folder's last checkpoint (checkpoints/last/<step>), None if none."""
+    last = os.path.join(folder, "checkpoints", "last")
     steps = [int(x) for x in os.listdir(last) if x.isdigit()] if os.path.isdir(last) else []
-    return None if steps and max(steps) >= env_steps else [r["name"] for r in runs]
+    return max(steps) if steps else None
 
 
 def _population_of(run_dir: str) -> str | None:
@@ -345,10 +351,18 @@ def _has_eval(run_dir: str) -> bool:
 
 
 def _finished(run_dir: str, steps: int, key: str = "step") -> bool:
-    """A stage is done when its metrics.jsonl reached ``steps``."""
+    """A stage is done when its metrics.jsonl reached ``steps`` and so did the checkpoint every phase saves
+    after its last line and its final evaluation: the run's own, or for a run of the population learner its
+    population's. (A run killed in its final evaluation has the line and not the checkpoint: it resumes.)"""
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(path):
         return False
     with open(path) as f:
         recs = [json.loads(l) for l in f if l.strip()]
-    return any(r.get(key, -1) >= steps for r in recs)
+    if not any(r.get(key, -1) >= steps for r in recs):
+        return False
+    population = _population_of(run_dir)
+    if population is not None:
+        return _unfinished_population(population) is None
+    last = _last_checkpoint(run_dir)
+    return last is not None and last >= steps

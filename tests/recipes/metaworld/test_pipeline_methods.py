@@ -83,12 +83,14 @@ class Fakes:
         self.calls = []
         self.env_steps = env_steps
         self.stop_at = None  # train_population: stop there, as if killed (checkpoint, no final lines)
+        self.kill_in_final_eval = False  # train_online: every line written, killed before the last checkpoint
 
     def train_offline(self, reward_ckpt, demos, iql_cfg, cfg, out_dir, *, resume, run_config, progress):
         self.calls.append(("offline", out_dir, cfg))
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, "metrics.jsonl"), "w") as f:
             f.write(json.dumps({"step": cfg.steps, "phase": "offline", "loss": 0.1}) + "\n")
+        os.makedirs(os.path.join(out_dir, "checkpoints", "last", str(cfg.steps)), exist_ok=True)  # after the line
         return {"step": cfg.steps}
 
     def train_online(self, task, reward_ckpt, offline_ckpt, sac_cfg, cfg, out_dir, *, resume, run_config, progress,
@@ -99,6 +101,8 @@ class Fakes:
             json.dump({**run_config, "online": {"reward_source": cfg.reward_source, "task": task, "seed": cfg.seed}}, f)
         with open(os.path.join(out_dir, "metrics.jsonl"), "w") as f:  # as train_online: no method field
             f.writelines(_eval_lines(self.env_steps, task, cfg.seed, cfg.reward_source))
+        if not self.kill_in_final_eval:  # the last checkpoint comes after the final evaluation
+            os.makedirs(os.path.join(out_dir, "checkpoints", "last", str(self.env_steps)), exist_ok=True)
         return {"env_step": self.env_steps}
 
     def train_population(self, runs, reward_ckpt, offline_ckpt, sac_cfg, cfg, out_dir, *, resume, progress,
@@ -211,6 +215,28 @@ def test_slices_run_skip_finished_and_merge_by_method(tmp_path, monkeypatch, pop
     t = res["table"]["methods"]
     assert t["rewind"]["env_step"] == 300 and t["sparse"]["iqm"] == pytest.approx(0.105)
     assert t["pretrain"]["iqm"] == pytest.approx(0.2) and t["pretrain"]["n_runs"] == 2
+
+
+def test_runs_killed_before_their_last_checkpoint_are_not_finished(tmp_path, monkeypatch):
+    """train_online writes its last lines, evaluates, then checkpoints; the offline loop logs, then
+    checkpoints. A run killed in between has metrics.jsonl at its end and no checkpoint there: the next call
+    trains it again (it resumes), and the call after finds it done."""
+    fk = patch(monkeypatch)
+    cfg = base_config(methods=("rewind",), online_seeds=(0,), population_size=1)
+    out, r_dir = str(tmp_path), str(tmp_path / "reward")
+    assert list(PL.train_offline_methods(cfg, out, r_dir, "demos", progress=False)) == ["rewind"]
+    shutil.rmtree(os.path.join(out, "offline", "checkpoints", "last", str(cfg.offline.steps)))
+    assert list(PL.train_offline_methods(cfg, out, r_dir, "demos", progress=False)) == ["rewind"]
+    assert PL.train_offline_methods(cfg, out, r_dir, "demos", progress=False) == {}
+
+    fk.kill_in_final_eval = True
+    PL.run_online_methods(cfg, out, r_dir, env_cfg=None, progress=False)
+    fk.calls.clear()
+    fk.kill_in_final_eval = False
+    got = PL.run_online_methods(cfg, out, r_dir, env_cfg=None, progress=False)
+    assert sorted(got) == ["rewind/door-lock/seed0", "rewind/reach-wall/seed0"] and len(sac_calls(fk)) == 2
+    fk.calls.clear()
+    assert PL.run_online_methods(cfg, out, r_dir, env_cfg=None, progress=False) == {} and fk.calls == []
 
 
 def test_populations_of_at_most_population_size_runs_resume_when_interrupted(tmp_path, monkeypatch):
