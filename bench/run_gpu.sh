@@ -2,7 +2,7 @@
 # Run the benchmarks on a GPU machine (the device tool), writing JSON + logs under $RES and packing them
 # into $OUT/results.tgz (the device tool returns at most 8 files).
 # Usage: bash bench/run_gpu.sh [names...]   (once per checkout first: bash bench/device_deps.sh, then carry .whl and .gl)
-#   names (run in the order given): kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol population
+#   names (run in the order given): kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol fig5 population
 # Each benchmark has its own time limit so one slow piece cannot eat the others' time.
 set -u
 OUT=${OUT:-bench/out}
@@ -18,7 +18,7 @@ if [ -d .whl ]; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$RES/nvidia-smi.csv" 2>&1
 WANT="${*:-fixture reward iql sac metaworld online iqlgraph encoders}"
-NAMES="kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol population"
+NAMES="kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol fig5 population"
 DEADLINE=${DEADLINE:-100000}  # seconds from the start: every run is cut to end 15 s before it
 run() {
   local name=$1 limit=$2; shift 2; local t0=$SECONDS
@@ -49,6 +49,11 @@ run_named() {  # one benchmark by name
     mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
       runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null
     for d in reward offline online/reach-wall/seed0; do cp runs/paper-state/$d/metrics.jsonl "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done ;;
+  # a slice of the Fig. 5 grid (issue 31), e.g. FIG5_ARGS="--online-tasks reach-wall,door-lock --online-seeds 0";
+  # every stage resumes, so the same command on a machine still warm continues where a cut call stopped
+  fig5) run fig5 ${FIG5_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state-fig5 --out runs/fig5 ${FIG5_ARGS:-}
+    mkdir -p "$RES/fig5"; cp -r runs/fig5/pipeline_summary.json runs/fig5/reward/eval runs/fig5/online/curves "$RES/fig5/" 2>/dev/null
+    (cd runs/fig5 && find online -name metrics.jsonl -o -name config.json | grep -v /curves/ | tar -czf "$RES/fig5/runs.tgz" -T -) 2>/dev/null ;;
   # R = 1, 4, 8, 16 online runs as one population (issue 31); the JSON is rewritten after every R, so a run
   # cut by its limit still returns the R values it finished (POPULATION_ARGS e.g. "--runs 8,16 --dtype bfloat16")
   population) run population ${POPULATION_LIMIT:-540} python3 bench/population.py ${POPULATION_ARGS:-} --out "$RES/population.json" ;;
