@@ -45,10 +45,14 @@ run_named() {  # one benchmark by name
   online) run online ${ONLINE_LIMIT:-240} env MUJOCO_GL=egl python3 bench/online.py --frame-encoder dinov2 --random-text --num-envs 16 --num-workers 16 ${ONLINE_ARGS:---dtype bfloat16 --steps 4096} --out "$RES/online.json" ;;
   iqlgraph) run iql_graphs ${IQLGRAPH_LIMIT:-70} env XLA_FLAGS="$GRAPHS" python3 bench/iql.py --calls 3 ${IQLGRAPH_ARGS:-} --variants ${IQLGRAPH_VARIANTS:-base,fused+unroll4} --trace-dir "$RES/iqltrace_graphs" --out "$RES/iql_graphs.json" ;;
   encoders) run encoders ${ENCODERS_LIMIT:-100} python3 bench/encoders.py ${ENCODERS_ARGS:---batches 1,32,256 --dtypes bfloat16,float32 --min-time 0.3} --out "$RES/encoders.json" ;;
-  protocol) run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out runs/paper-state ${PROTOCOL_ARGS:-}
-    mkdir -p "$RES/protocol"; cp -r runs/paper-state/pipeline_summary.json runs/paper-state/reward/eval \
-      runs/paper-state/online/curves "$RES/protocol/" 2>/dev/null
-    for d in reward offline online/reach-wall/seed0; do cp runs/paper-state/$d/metrics.jsonl "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done ;;
+  # the paper-state protocol into PROTOCOL_OUT (default runs/paper-state; data made beforehand with
+  # --stop-after encode can be carried there), e.g. PROTOCOL_ARGS="--stop-after offline"
+  protocol) po=${PROTOCOL_OUT:-runs/paper-state}
+    run protocol ${PROTOCOL_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state --out "$po" ${PROTOCOL_ARGS:-}
+    mkdir -p "$RES/protocol"; cp -r "$po/pipeline_summary.json" "$po/reward/eval" "$po/online/curves" "$RES/protocol/" 2>/dev/null
+    cp "$po/reward/config.json" "$RES/protocol/reward.config.json" 2>/dev/null
+    for d in reward offline online/reach-wall/seed0 online/rewind/reach-wall/seed0; do
+      cp "$po/$d/metrics.jsonl" "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done ;;
   # a slice of the Fig. 5 grid (issue 31), e.g. FIG5_ARGS="--online-tasks reach-wall,door-lock --online-seeds 0";
   # every stage resumes, so the same command on a machine still warm continues where a cut call stopped
   fig5) run fig5 ${FIG5_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state-fig5 --out runs/fig5 ${FIG5_ARGS:-}
