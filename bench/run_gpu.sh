@@ -27,7 +27,7 @@ run() {
   echo "=== $name"; timeout "$limit" "$@" > "$RES/$name.log" 2>&1; echo "rc=$? $((SECONDS - t0))s"
   grep -E "updates/s|steps/s|steps_per_s\"|img/s|error|Error" "$RES/$name.log" | tail -4 | cut -c1-200
 }
-pack() { find "$RES" -name '*.xplane.pb' -delete; tar -czf "$OUT/results.tgz" -C "$RES" . ; }
+pack() { find "$RES" -name '*.xplane.pb' -delete; tar -czf "$OUT/results.tgz.part" -C "$RES" . && mv "$OUT/results.tgz.part" "$OUT/results.tgz"; }
 trap pack EXIT
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"
 run_named() {  # one benchmark by name
@@ -65,5 +65,6 @@ run_named() {  # one benchmark by name
   esac
 }
 # in the order named, so a short call measures what matters most first
-for name in $WANT; do run_named "$name"; done
+# packed after each: a call killed later (its device time spent, no EXIT trap) still returns what finished
+for name in $WANT; do run_named "$name"; pack; done
 exit 0
