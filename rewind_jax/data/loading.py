@@ -7,6 +7,7 @@ import os
 import h5py
 
 from rewind_jax.data import store as store_mod
+from rewind_jax.data.release import import_release_h5
 from rewind_jax.data.store import StoreError, TrajectoryStore
 
 
@@ -29,7 +30,6 @@ def open_store(path: str, role: str = "data", frame_dtype: str = "auto") -> Traj
     if fmt == store_mod.FORMAT:
         return TrajectoryStore.load(path).with_frame_dtype(frame_dtype, where=f"--{role} {path}")
     if is_release:
-        from rewind_jax.data.release import import_release_h5
         return import_release_h5(path, frame_dtype=frame_dtype)
     raise StoreError(f"--{role}: {path} is neither a rewind-jax TrajectoryStore (format attribute "
                      f"{fmt!r}) nor a release embedding file (groups with 'minilm_lang_embedding')")
