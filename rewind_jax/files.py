@@ -1,10 +1,11 @@
 """Atomic file writes: a file is either its old self or its whole new self, never half-written.
 
-Every writer in the package (stores, labelled transitions, run configs and metrics, reports, model folders,
-calibrations) goes through :func:`atomic_path`: it hands out a temporary name in the target's own folder (so
-the final rename stays on one file system), renames it onto the target when the block ends cleanly, and
-removes it when the block raises, leaving the old file untouched. Ground floor: imports nothing of the
-package.
+The package's file writers (stores, labelled transitions, run configs, reward reports, annotated datasets,
+release .pth exports, calibrations) go through :func:`atomic_path`: it hands out a temporary name in the
+target's own folder (so the final rename stays on one file system), renames it onto the target when the
+block ends cleanly, and removes it when the block raises, leaving the old file untouched. (A model folder is
+written whole into a temporary folder and swapped into place by ``export.py``.) Ground floor: imports
+nothing of the package.
 """
 
 from __future__ import annotations
