@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Sequence
+from typing import Any
 
 import flax.linen as nn
 import flax.struct
@@ -74,18 +74,16 @@ class ChunkedIQLConfig:
 class ChunkValue(nn.Module):
     """V(s): obs (B, O) -> (B,); pre-LayerNorm transformer encoder over [input tokens, readout]."""
 
-    token_dims: Sequence[int] = (384, 768, 768, 12)
-    d_model: int = 256
-    num_heads: int = 8
-    ff_dim: int = 1024
+    cfg: cnets.ChunkedConfig
+    """Its sizes: token_dims, d_model, num_heads, ff_dim (as the critics')."""
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        batch = obs.shape[:-1]
-        x = cnets.InputTokens(self.token_dims, self.d_model, name="inputs")(obs)
-        readout = self.param("readout", nn.initializers.normal(0.02), (1, self.d_model))
+        c, batch = self.cfg, obs.shape[:-1]
+        x = cnets.InputTokens(c.token_dims, c.d_model, name="inputs")(obs)
+        readout = self.param("readout", nn.initializers.normal(0.02), (1, c.d_model))
         x = jnp.concatenate([x, jnp.broadcast_to(readout, batch + readout.shape)], axis=-2)
-        x = cnets.EncoderLayer(self.d_model, self.num_heads, self.ff_dim, layer_norm=True, name="encoder")(x)
+        x = cnets.EncoderLayer(c.d_model, c.num_heads, c.ff_dim, layer_norm=True, name="encoder")(x)
         x = nn.LayerNorm(name="norm_out")(x[..., -1, :])
         return nn.Dense(1, name="head")(x)[..., 0]
 
@@ -106,7 +104,7 @@ class ChunkedIQLState(flax.struct.PyTreeNode):
 def _modules(cfg: cnets.ChunkedConfig, lr: float):
     # same objects for equal configs, so update_n compiles once per architecture (TrainState metadata)
     return (cnets.policy_module(cfg), cnets.critic_module(cfg, cfg.num_critics),
-            ChunkValue(cfg.token_dims, cfg.d_model, cfg.num_heads, cfg.ff_dim), nets.cached_adam(lr))
+            ChunkValue(cfg), nets.cached_adam(lr))
 
 
 @functools.lru_cache(maxsize=8)

@@ -197,45 +197,38 @@ class ChunkedPolicy(nn.Module):
     The deterministic chunk is tanh(mean) reshaped to (B, H, A) (``deterministic_chunks``).
     """
 
-    token_dims: Sequence[int] = (384, 768, 768, 12)
-    chunk_len: int = 60
-    act_dim: int = 12
-    d_model: int = 256
-    num_heads: int = 8
-    ff_dim: int = 1024
+    cfg: ChunkedConfig
+    """Its sizes: token_dims, chunk_len, act_dim, d_model, num_heads, ff_dim."""
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        memory = InputTokens(self.token_dims, self.d_model, name="inputs")(obs)
-        queries = self.param("queries", nn.initializers.normal(0.02), (self.chunk_len, self.d_model))
+        c = self.cfg
+        memory = InputTokens(c.token_dims, c.d_model, name="inputs")(obs)
+        queries = self.param("queries", nn.initializers.normal(0.02), (c.chunk_len, c.d_model))
         x = jnp.broadcast_to(queries, obs.shape[:-1] + queries.shape)
-        x = DecoderLayer(self.d_model, self.num_heads, self.ff_dim, layer_norm=False, name="decoder")(x, memory)
-        mean = nn.Dense(self.act_dim, kernel_init=_dense_init, name="mean")(x)
-        log_std = nn.Dense(self.act_dim, kernel_init=_dense_init, name="log_std")(x)
-        flat = obs.shape[:-1] + (self.chunk_len * self.act_dim,)
+        x = DecoderLayer(c.d_model, c.num_heads, c.ff_dim, layer_norm=False, name="decoder")(x, memory)
+        mean = nn.Dense(c.act_dim, kernel_init=_dense_init, name="mean")(x)
+        log_std = nn.Dense(c.act_dim, kernel_init=_dense_init, name="log_std")(x)
+        flat = obs.shape[:-1] + (c.flat_act_dim,)
         return mean.reshape(flat), jnp.clip(log_std, nets.LOG_STD_MIN, nets.LOG_STD_MAX).reshape(flat)
 
 
 class ChunkCritic(nn.Module):
     """Q(s, chunk): obs (B, O), flat chunk (B, H * A) -> (B,). LayerNorm (pre-norm + final)."""
 
-    token_dims: Sequence[int] = (384, 768, 768, 12)
-    chunk_len: int = 60
-    act_dim: int = 12
-    d_model: int = 256
-    num_heads: int = 8
-    ff_dim: int = 1024
+    cfg: ChunkedConfig
+    """Its sizes: token_dims, chunk_len, act_dim, d_model, num_heads, ff_dim."""
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        batch = obs.shape[:-1]
-        inputs = InputTokens(self.token_dims, self.d_model, name="inputs")(obs)
-        chunk = action.reshape(batch + (self.chunk_len, self.act_dim))
-        steps = nn.Dense(self.d_model, kernel_init=_dense_init, name="action_proj")(chunk)
-        steps = steps + self.param("action_position", nn.initializers.normal(0.02), (self.chunk_len, self.d_model))
-        readout = self.param("readout", nn.initializers.normal(0.02), (1, self.d_model))
+        c, batch = self.cfg, obs.shape[:-1]
+        inputs = InputTokens(c.token_dims, c.d_model, name="inputs")(obs)
+        chunk = action.reshape(batch + (c.chunk_len, c.act_dim))
+        steps = nn.Dense(c.d_model, kernel_init=_dense_init, name="action_proj")(chunk)
+        steps = steps + self.param("action_position", nn.initializers.normal(0.02), (c.chunk_len, c.d_model))
+        readout = self.param("readout", nn.initializers.normal(0.02), (1, c.d_model))
         x = jnp.concatenate([inputs, steps, jnp.broadcast_to(readout, batch + readout.shape)], axis=-2)
-        x = EncoderLayer(self.d_model, self.num_heads, self.ff_dim, layer_norm=True, name="encoder")(x)
+        x = EncoderLayer(c.d_model, c.num_heads, c.ff_dim, layer_norm=True, name="encoder")(x)
         x = nn.LayerNorm(name="norm_out")(x[..., -1, :])
         return nn.Dense(1, kernel_init=_dense_init, name="head")(x)[..., 0]
 
@@ -246,29 +239,23 @@ class ChunkCriticEnsemble(nn.Module):
     Every parameter leaf has a leading member axis under ``params['members']`` (``subsample_members``).
     """
 
-    num_members: int = 5
-    token_dims: Sequence[int] = (384, 768, 768, 12)
-    chunk_len: int = 60
-    act_dim: int = 12
-    d_model: int = 256
-    num_heads: int = 8
-    ff_dim: int = 1024
+    cfg: ChunkedConfig
+    """Each member's sizes."""
+    num_members: int
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         members = nn.vmap(ChunkCritic, variable_axes={"params": 0}, split_rngs={"params": True},
                           in_axes=None, out_axes=0, axis_size=self.num_members)
-        return members(self.token_dims, self.chunk_len, self.act_dim, self.d_model, self.num_heads, self.ff_dim,
-                       name="members")(obs, action)
+        return members(self.cfg, name="members")(obs, action)
 
 
 def policy_module(cfg: ChunkedConfig) -> ChunkedPolicy:
-    return ChunkedPolicy(cfg.token_dims, cfg.chunk_len, cfg.act_dim, cfg.d_model, cfg.num_heads, cfg.ff_dim)
+    return ChunkedPolicy(cfg)
 
 
 def critic_module(cfg: ChunkedConfig, num_members: int) -> ChunkCriticEnsemble:
-    return ChunkCriticEnsemble(num_members, cfg.token_dims, cfg.chunk_len, cfg.act_dim, cfg.d_model,
-                               cfg.num_heads, cfg.ff_dim)
+    return ChunkCriticEnsemble(cfg, num_members)
 
 
 def count_params(tree) -> int:
