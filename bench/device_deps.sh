@@ -13,7 +13,9 @@ done
 # the device image has jax, flax, optax, orbax, chex, torch, transformers, h5py, opencv, matplotlib, rich, tqdm
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp $plat -d .whl \
   mujoco==3.3.0 metaworld==3.1.1 tyro==1.0.17 gymnasium==1.4.0 farama-notifications==0.0.6 docstring-parser==0.18.0 shtab==1.14.2 \
-  typeguard==4.7.0 pyopengl==3.1.10 glfw==2.11.1 pytest==9.2.0 iniconfig==2.3.1 pluggy==1.7.0  # pytest: kernel tests on the GPU
+  typeguard==4.7.0 pyopengl==3.1.10 glfw==2.11.1 pytest==9.2.0 iniconfig==2.3.1 pluggy==1.7.0 \
+  fastapi==0.168.1 starlette==1.10.0 pydantic==2.13.4 pydantic-core==2.46.4 uvicorn==0.58.0 httptools==0.9.0 \
+  typing-inspection==0.4.2 annotated-types==0.7.0  # pytest: kernel tests on the GPU; fastapi..: bench/serve.py
 o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
 mkdir -p /tmp/amd64/partial
 apt-get $o update > /dev/null

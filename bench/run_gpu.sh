@@ -2,7 +2,7 @@
 # Run the benchmarks on a GPU machine (the device tool), writing JSON + logs under $RES and packing them
 # into $OUT/results.tgz (the device tool returns at most 8 files).
 # Usage: bash bench/run_gpu.sh [names...]   (once per checkout first: bash bench/device_deps.sh, then carry .whl and .gl)
-#   names (run in the order given): kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol fig5 population
+#   names (run in the order given): kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol fig5 population serve
 # Each benchmark has its own time limit so one slow piece cannot eat the others' time.
 set -u
 OUT=${OUT:-bench/out}
@@ -18,7 +18,7 @@ if [ -d .whl ]; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$RES/nvidia-smi.csv" 2>&1
 WANT="${*:-fixture reward iql sac metaworld online iqlgraph encoders}"
-NAMES="kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol fig5 population"
+NAMES="kernels fixture reward rvariants reward_f32 iql sac metaworld online iqlgraph encoders protocol fig5 population serve"
 DEADLINE=${DEADLINE:-100000}  # seconds from the start: every run is cut to end 15 s before it
 run() {
   local name=$1 limit=$2; shift 2; local t0=$SECONDS
@@ -61,6 +61,9 @@ run_named() {  # one benchmark by name
   # R = 1, 4, 8, 16 online runs as one population (issue 31); the JSON is rewritten after every R, so a run
   # cut by its limit still returns the R values it finished (POPULATION_ARGS e.g. "--runs 8,16 --dtype bfloat16")
   population) run population ${POPULATION_LIMIT:-540} python3 bench/population.py ${POPULATION_ARGS:-} --out "$RES/population.json" ;;
+  # the reward server (issue 32), batching on vs off, paper model, embedding inputs; needs the serve wheels
+  # (fastapi, uvicorn, ...: bench/device_deps.sh) in .whl
+  serve) run serve ${SERVE_LIMIT:-150} python3 bench/serve.py ${SERVE_ARGS:---model-size paper --repeats 1} --out "$RES/serve.json" ;;
   *) echo "=== $1: unknown name (known: $NAMES)" ;;
   esac
 }
