@@ -5,10 +5,12 @@ import json
 import os
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
 from rewind_jax.annotate import AnnotateError, annotate, main
+from rewind_jax.annotate.dataset import aggregate_stats, feature_stats, histogram_quantile
 from rewind_jax.data import lerobot
 from rewind_jax.encoders import load_frame_encoder
 from rewind_jax.reward.handle import RewardModel
@@ -171,12 +173,23 @@ def test_v30_dinov2_model_cli_round_trip(tmp_path, capsys):
     assert t.column("stats/action/mean").to_pylist() == [[0.0] * 6] * 3  # the input's own columns kept
     np.testing.assert_allclose(np.array(t.column("stats/next.reward/max").to_pylist())[:, 0],
                                [got[i][1].max() for i in range(3)], rtol=1e-6)
+    # LeRobot's quantile estimate of each episode's rewards (not np.quantile's), and the stats columns before
+    # LeRobot's meta/episodes/ columns, as it orders them
+    for stat, q in (("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)):
+        assert [v[0] for v in t.column(f"stats/next.reward/{stat}").to_pylist()] == \
+            [histogram_quantile(got[i][1].astype(np.float32), q) for i in range(3)]
+    names = t.column_names
+    assert max(names.index(c) for c in names if c.startswith("stats/")) < names.index("meta/episodes/chunk_index")
+    # meta/stats.json: aggregated from the episodes' stats as LeRobot does (count-weighted, pooled std)
     total = json.load(open(out / "meta" / "stats.json"))
     assert total["action"] == stats["action"]
     every = np.concatenate([got[i][1] for i in range(3)])
     assert total["next.reward"]["count"] == [len(every)]
-    np.testing.assert_allclose([total["next.reward"][k][0] for k in ("min", "max", "mean", "std", "q50")],
-                               [every.min(), every.max(), every.mean(), every.std(), np.quantile(every, 0.5)], rtol=1e-6)
+    np.testing.assert_allclose([total["next.reward"][k][0] for k in ("min", "max", "mean")],
+                               [every.min(), every.max(), every.mean()], rtol=1e-6)
+    np.testing.assert_allclose(total["next.reward"]["std"][0], every.std(), rtol=1e-4)  # E[x^2]-E[x]^2 in float32
+    q50 = np.array([v[0] for v in t.column("stats/next.reward/q50").to_pylist()])
+    np.testing.assert_allclose(total["next.reward"]["q50"][0], (q50 * np.array(LENGTHS)).sum() / sum(LENGTHS), rtol=1e-12)
     # two episodes share data file-000: one parquet row group per episode, as LeRobot writes v3.0
     assert pq.ParquetFile(out / "data/chunk-000/file-000.parquet").num_row_groups == 2
     # refusals: a finished output, an output inside the input, an unknown camera, several cameras
@@ -189,3 +202,60 @@ def test_v30_dinov2_model_cli_round_trip(tmp_path, capsys):
     assert "no camera 'side' (has ['top'])" in capsys.readouterr().err
     assert main(["--lerobot", str(src), "--model", str(folder), "--out", str(tmp_path / "o3"), "--quiet"]) == 2
     assert "give exactly one of --instruction" in capsys.readouterr().err
+
+
+def test_statistics_follow_lerobots_estimators():
+    """The stats an annotation writes are those LeRobot computes when it records (lerobot.datasets.compute_stats):
+    known answers of its histogram quantile, its small-episode rule and its aggregation."""
+    # 7 frames, six 0 and one 5: q90's target count 6.3 falls in the last of 5000 bins over [-1e-10, 5 + 1e-10],
+    # 0.3 of the way in (np.quantile's linear interpolation would say 2.0)
+    x = np.array([0, 0, 0, 0, 0, 0, 5], np.float32)
+    assert histogram_quantile(x, 0.9) == pytest.approx(5 - 0.7 * 5 / 5000, abs=1e-6)  # float32 edges
+    # a target inside the first bin (q50: 3.5 of the six 0s) gives that bin's lower edge, as LeRobot's
+    assert histogram_quantile(x, 0.5) == pytest.approx(-1e-10, abs=1e-12)
+    assert histogram_quantile(x, 1.0) == pytest.approx(5.0, abs=1e-6)  # all of the last bin: its upper edge
+    # many frames: within one bin of the exact quantile
+    y = np.random.default_rng(0).normal(size=20000).astype(np.float32)
+    for q in (0.01, 0.1, 0.5, 0.9, 0.99):
+        assert abs(histogram_quantile(y, q) - np.quantile(y, q)) <= (y.max() - y.min()) / 5000 + 1e-6
+    # with quantiles (v3.0): std from float32 moments; one frame: quantiles are the mean, std 0
+    s = feature_stats(np.array([0.25, 0.5, 1.0], np.float32), quantiles=True)
+    assert s["count"] == [3] and s["mean"] == [pytest.approx(1.75 / 3)]
+    assert s["std"][0] == pytest.approx(np.std([0.25, 0.5, 1.0]), rel=1e-6)
+    one = feature_stats(np.array([0.7], np.float32), quantiles=True)
+    assert one["std"] == [0.0] and all(one[k] == one["mean"] for k in ("q01", "q10", "q50", "q90", "q99"))
+    assert sorted(feature_stats(x, quantiles=False)) == ["count", "max", "mean", "min", "std"]  # v2.1
+    # aggregation: count-weighted mean and quantiles, pooled std = the std of all frames
+    a, b = np.array([0, 1, 2, 3], np.float32), np.array([10, 12], np.float32)
+    tot = aggregate_stats([feature_stats(a, True), feature_stats(b, True)])
+    both = np.concatenate([a, b])
+    assert tot["count"] == [6] and tot["min"] == [0.0] and tot["max"] == [12.0]
+    assert tot["mean"][0] == pytest.approx(both.mean()) and tot["std"][0] == pytest.approx(both.std(), rel=1e-6)
+    assert tot["q50"][0] == pytest.approx((4 * histogram_quantile(a, 0.5) + 2 * histogram_quantile(b, 0.5)) / 6)
+
+
+def test_a_reward_the_input_already_has_is_replaced_in_its_place(tmp_path):
+    """A dataset with its own next.reward (LeRobot records one for some robots): the column and its feature keep
+    their places (feature order = column order, as LeRobot writes and later appends), and the values are ours."""
+    src = tmp_path / "with_reward"
+    write_v21(src)
+    info_path = src / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    names = list(info["features"])
+    info["features"] = {names[0]: info["features"][names[0]], "next.reward": {"dtype": "float32", "shape": [1],
+                        "names": None}, **{k: info["features"][k] for k in names[1:]}}
+    info_path.write_text(json.dumps(info))
+    for p in sorted((src / "data").rglob("*.parquet")):
+        t = pq.read_table(p)
+        pq.write_table(t.add_column(1, "next.reward", pa.array(np.full(len(t), -3.0, np.float32))), p)
+    run, _ = make_run(tmp_path / "r")
+    model = RewardModel.load(run)
+    out = tmp_path / "annotated"
+    annotate(str(src), model, str(out), instruction=INSTRUCTION, progress=False)
+    feats = list(json.loads((out / "meta" / "info.json").read_text())["features"])
+    assert feats.index("next.reward") == 1 and feats[-1] == "observation.progress"
+    ds = lerobot.open_lerobot(out)
+    for i in sorted(ds.episodes):
+        t = lerobot.episode_table(ds, i)
+        assert t.column_names.index("next.reward") == 1
+        assert (lerobot.episode_column(ds, i, "next.reward", t) != -3.0).all()

@@ -20,14 +20,66 @@ from rewind_jax.data import lerobot as lr
 from rewind_jax.files import write_atomic
 
 
+QUANTILE_BINS = 5000  # LeRobot's RunningQuantileStats default
+
+
+def histogram_quantile(x: np.ndarray, q: float, bins: int = QUANTILE_BINS) -> float:
+    """LeRobot's quantile estimate (lerobot.datasets.compute_stats, v3.0 statistics): ``bins`` equal bins from
+    min - 1e-10 to max + 1e-10, the first bin whose cumulative count reaches q * n, and a linear
+    interpolation inside it (the lower edge below the first bin, the upper edge past the last). For a
+    few frames it differs much from ``np.quantile`` (7 values, six 0 and one 5: q90 is 4.9993, not 2.0)."""
+    lo, hi = x.min(), x.max()
+    edges = np.linspace(lo - 1e-10, hi + 1e-10, bins + 1)
+    cum = np.cumsum(np.histogram(x, bins=edges)[0])
+    target = q * len(x)
+    i = int(np.searchsorted(cum, target))
+    if i == 0:
+        return float(edges[0])
+    if i >= len(cum):
+        return float(edges[-1])
+    before = cum[i - 1]
+    inside = cum[i] - before
+    if inside == 0:
+        return float(edges[i])
+    return float(edges[i] + (target - before) / inside * (edges[i + 1] - edges[i]))
+
+
 def feature_stats(x: np.ndarray, quantiles: bool) -> dict[str, list]:
-    """LeRobot's per-feature statistics of a scalar feature's values (lists of shape (1,))."""
-    x = np.asarray(x, np.float64).reshape(-1)
-    out = {"min": [float(x.min())], "max": [float(x.max())], "mean": [float(x.mean())], "std": [float(x.std())],
-           "count": [int(len(x))]}
+    """One episode's statistics of a float32 scalar feature (lists of shape (1,)), computed as LeRobot
+    computes them when it records the episode, so an annotated dataset holds what LeRobot would have
+    written: with quantiles (the v3.0 writers, ``RunningQuantileStats``) the moments in float32 with the std
+    from E[x^2] - E[x]^2 and the quantiles from ``histogram_quantile``; without (v2.1's writers) numpy's
+    min / max / mean / std of the float32 values. Under 2 frames the quantiles are the mean, as LeRobot's."""
+    x = np.asarray(x, np.float32).reshape(-1)
+    out = {"min": [float(x.min())], "max": [float(x.max())], "mean": [float(np.mean(x))]}
+    if quantiles and len(x) >= 2:
+        mean, mean_sq = np.mean(x), np.mean(x * x)
+        out["std"] = [float(np.sqrt(np.maximum(np.float32(0), mean_sq - mean * mean)))]
+    else:
+        out["std"] = [float(np.std(x))]
+    out["count"] = [int(len(x))]
     if quantiles:
         for q in QUANTILES:
-            out[f"q{int(round(q * 100)):02d}"] = [float(np.quantile(x, q))]
+            key = f"q{int(round(q * 100)):02d}"
+            out[key] = [histogram_quantile(x, q)] if len(x) >= 2 else list(out["mean"])
+    return out
+
+
+def aggregate_stats(episodes: Sequence[dict[str, list]]) -> dict[str, list]:
+    """The dataset's statistics of a feature from its episodes', as LeRobot aggregates them (meta/stats.json):
+    min of the minima, max of the maxima, the count-weighted mean, the pooled std (each episode's variance
+    plus its mean's squared distance to the total mean, count-weighted) and count-weighted means of the
+    episodes' quantiles (not the quantiles of all frames)."""
+    n = np.array([e["count"][0] for e in episodes], np.float64)
+    means = np.array([e["mean"][0] for e in episodes], np.float64)
+    var = np.array([e["std"][0] for e in episodes], np.float64) ** 2
+    total = n.sum()
+    mean = float((means * n).sum() / total)
+    out = {"min": [min(e["min"][0] for e in episodes)], "max": [max(e["max"][0] for e in episodes)],
+           "mean": [mean], "std": [float(np.sqrt(((var + (means - mean) ** 2) * n).sum() / total))],
+           "count": [int(total)]}
+    for key in [k for k in episodes[0] if k[0] == "q" and k[1:].isdigit()]:
+        out[key] = [float((np.array([e[key][0] for e in episodes], np.float64) * n).sum() / total)]
     return out
 
 
@@ -55,9 +107,7 @@ class DatasetWriter:
         quantiles = self._input_has_quantiles()
         per_ep = {i: {PROGRESS_KEY: feature_stats(p, quantiles), REWARD_KEY: feature_stats(r, quantiles)}
                   for i, (p, r, _) in labels.items()}
-        every = {PROGRESS_KEY: np.concatenate([labels[i][0] for i in sorted(labels)]),
-                 REWARD_KEY: np.concatenate([labels[i][1] for i in sorted(labels)])}
-        total = {k: feature_stats(v, quantiles) for k, v in every.items()}
+        total = {k: aggregate_stats([per_ep[i][k] for i in sorted(per_ep)]) for k in (PROGRESS_KEY, REWARD_KEY)}
         if self.version.startswith("v3"):
             for rel in ep_files:
                 self._write_episode_meta(rel, per_ep)
@@ -66,10 +116,8 @@ class DatasetWriter:
             self._write_episodes_stats(per_ep)
             self._write_stats(total, required=False)
         info = dict(_read_json(os.path.join(self.root, "meta", "info.json")))
-        feats = {k: v for k, v in info["features"].items() if k not in (REWARD_KEY, PROGRESS_KEY)}
-        feats[REWARD_KEY] = dict(SCALAR_FEATURE)
-        feats[PROGRESS_KEY] = dict(SCALAR_FEATURE)
-        info["features"] = feats
+        # a feature the input already declares keeps its place (its column keeps its place in the parquet)
+        info["features"] = {**info["features"], REWARD_KEY: dict(SCALAR_FEATURE), PROGRESS_KEY: dict(SCALAR_FEATURE)}
         _write_json(os.path.join(self.out, "meta", "info.json"), info)
         shutil.rmtree(self.work, ignore_errors=True)
 
@@ -155,12 +203,19 @@ class DatasetWriter:
             raise AnnotateError(f"{src}: missing column 'episode_index'")
         eps = [int(i) for i in t.column("episode_index").to_pylist()]
         drop = [c for c in t.column_names if any(c.startswith(f"stats/{k}/") for k in (REWARD_KEY, PROGRESS_KEY))]
+        # where LeRobot keeps stats columns: in place of the old ones, else after the other features' stats
+        # and before meta/episodes/chunk_index, file_index
+        names = t.column_names
+        at = names.index(drop[0]) if drop else next(
+            (j for j, c in enumerate(names) if c.startswith("meta/episodes/")), len(names))
+        at -= sum(1 for c in names[:at] if c in drop)
         t = t.drop_columns(drop)
         for feat in (REWARD_KEY, PROGRESS_KEY):
             for stat in per_ep[eps[0]][feat]:
                 vals = [per_ep[i][feat][stat] for i in eps]
                 typ = pa.list_(pa.int64()) if stat == "count" else pa.list_(pa.float64())
-                t = t.append_column(f"stats/{feat}/{stat}", pa.array(vals, typ))
+                t = t.add_column(at, f"stats/{feat}/{stat}", pa.array(vals, typ))
+                at += 1
         t = t.replace_schema_metadata(_hf_metadata(t.schema.metadata, (), drop=drop,
                                                    sequences=[c for c in t.column_names if c.startswith("stats/")
                                                               and c.split("/")[1] in (REWARD_KEY, PROGRESS_KEY)]))

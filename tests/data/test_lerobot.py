@@ -119,7 +119,7 @@ def write_v30(root):
                          "videos/observation.images.top/chunk_index": 0, "videos/observation.images.top/file_index": fi,
                          "videos/observation.images.top/from_timestamp": t_off,
                          "videos/observation.images.top/to_timestamp": t_off + n / FPS,
-                         "stats/action/mean": [0.0] * 6})
+                         "stats/action/mean": [0.0] * 6, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
             vid.append(eps[i]["top"])
             t_off += n / FPS
             start += n
