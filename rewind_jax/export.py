@@ -34,7 +34,7 @@ import numpy as np
 from safetensors.numpy import save_file
 
 from rewind_jax.checkpoint import config_to_json
-from rewind_jax.files import write_atomic
+from rewind_jax.files import default_mode, write_atomic
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.model_folder import (CARD_FILE, CONFIG_FILE, FORMAT, FORMAT_VERSION, INSTRUCTIONS_FILE,
                                             WEIGHTS_FILE, WEIGHTS_FORMAT, ModelFolderError, flatten_params, sha256_file)
@@ -203,6 +203,7 @@ def write_model_folder(model: RewardModel, out: str, *, command: str | None = No
     flat = flatten_params(model.params)
     tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.tmp-", dir=parent)
     try:
+        os.chmod(tmp, default_mode(directory=True))  # a folder as mkdir makes it, not mkdtemp's private 0o700
         wpath = os.path.join(tmp, WEIGHTS_FILE)
         save_file(flat, wpath, metadata={"format": WEIGHTS_FORMAT, "format_version": str(FORMAT_VERSION)})
         conf["weights"]["sha256"] = sha256_file(wpath)
@@ -214,6 +215,8 @@ def write_model_folder(model: RewardModel, out: str, *, command: str | None = No
             f.write("\n")
         with open(os.path.join(tmp, CARD_FILE), "w") as f:
             f.write(model_card(conf, {k: tuple(v.shape) for k, v in flat.items()}))
+        for name in os.listdir(tmp):  # safetensors writes its files 0o600
+            os.chmod(os.path.join(tmp, name), default_mode())
         _swap_into_place(tmp, out)
     finally:
         if os.path.exists(tmp):
@@ -245,6 +248,10 @@ def release_checkpoint(model: RewardModel) -> dict:
     args = argparse.Namespace(max_length=c.num_frames, num_heads=c.num_heads, num_layers=c.num_layers,
                               hidden_dim=c.d_model, video_dim=c.frame_dim, text_dim=c.text_dim, ff_dim=c.ff_dim,
                               head_dim=c.head_dim, dropout=c.dropout,
+                              # the release's reward wrapper (ReWiNDRewardModel._calculate_reward_batch) and its
+                              # utils (compute_rewind_reward, generate_rewind_data) read this flag to pad or
+                              # subsample a clip to max_length frames; rewind-jax's model reads clips that way
+                              subsample_video=True,
                               frame_encoder=model.frame_encoder_name, text_encoder=model.text_encoder_name,
                               exported_by="rewind-jax", source=str(src.get("run_dir") or src.get("path")),
                               step=src.get("step"))

@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import stat
 import subprocess
 import sys
 
@@ -164,6 +165,12 @@ def test_export_refuses_to_replace_and_overwrites_atomically(exported, capsys):
     assert RewardModel.from_pretrained(out).info["training"]["step"] == 50
     assert sorted(os.listdir(os.path.dirname(out))) == ["tiny"]
     assert export_main(["--ckpt", run, "--out", out, "--overwrite"]) == 0  # back to 'best' for the other tests
+    # readable by others as mkdir / open would make them (umask 022 here), not the temp folder's 0o700
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o777 & ~mask
+    for f in os.listdir(out):
+        assert stat.S_IMODE(os.stat(os.path.join(out, f)).st_mode) == 0o666 & ~mask, f
 
 
 def test_device_rewards_are_the_trainer_loaders_numbers(exported):
@@ -318,6 +325,7 @@ def test_release_pth_loads_into_a_torch_model_of_the_release_layout(exported, tm
     assert sorted(ckpt) == ["args", "epoch", "model_state_dict", "optimizer_state_dict", "scheduler_state_dict"]
     args = ckpt["args"]
     assert (args.max_length, args.num_heads, args.hidden_dim) == (8, 4, 32)
+    assert args.subsample_video is True  # the release's online reward wrapper reads it (AttributeError without)
     m = TorchReWiND(TINY.frame_dim, TINY.text_dim, TINY.d_model, args.num_heads, TINY.num_layers, TINY.ff_dim,
                     TINY.head_dim)
     m.load_state_dict(ckpt["model_state_dict"], strict=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -81,3 +82,20 @@ def test_transitions_and_calibration_writes_are_atomic(tmp_path, monkeypatch):
     assert info == {"reward_source": "sparse"}
     assert load_calibration(tmp_path / "cal.json") == cal
     assert sorted(os.listdir(tmp_path)) == ["cal.json", "t.h5"]
+
+
+def test_new_files_get_the_umask_mode_and_replaced_files_keep_theirs(tmp_path):
+    """Not mkstemp's private 0o600: a new file as open(path, 'w') makes it, a replaced file with its own mode."""
+    old = os.umask(0o022)
+    try:
+        write_atomic(tmp_path / "a.txt", lambda t: open(t, "w").write("x"))
+        assert stat.S_IMODE(os.stat(tmp_path / "a.txt").st_mode) == 0o644
+        os.chmod(tmp_path / "a.txt", 0o640)
+        write_json_atomic(tmp_path / "a.txt", {"b": 1})
+        assert stat.S_IMODE(os.stat(tmp_path / "a.txt").st_mode) == 0o640
+        os.umask(0o077)
+        with atomic_path(tmp_path / "c.bin") as t:
+            open(t, "wb").write(b"y")
+        assert stat.S_IMODE(os.stat(tmp_path / "c.bin").st_mode) == 0o600
+    finally:
+        os.umask(old)
