@@ -73,7 +73,7 @@ def served(tmp_path_factory):
     folder = root / "model"
     assert export_main(["--ckpt", run, "--out", str(folder)]) == 0
     proc, url = start_server(folder, root / "server.log", "--max-batch", "8", "--max-wait-ms", "5",
-                             "--max-body-mb", "1", "--max-frames", "64")
+                             "--max-body-mb", "1", "--max-frames", "64", "--body-timeout-s", "2")
     try:
         yield url, folder, RewardModel.from_pretrained(str(folder)), root
     finally:
@@ -91,6 +91,30 @@ def bomb() -> bytes:
     buf = io.BytesIO()
     np.savez_compressed(buf, frame_embeddings=np.zeros((1000, 1000), np.float64))
     return buf.getvalue()
+
+
+def lying_bomb(rows: int = 2000) -> bytes:
+    """An .npz whose member inflates to rows x 1 kB but whose headers declare 1,000 bytes (a bomb that passes
+    a check of the declared sizes)."""
+    import struct
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, frame_embeddings=np.zeros((rows, 125), np.float64))
+    b = bytearray(buf.getvalue())
+    for sig, off in ((b"PK\x03\x04", 22), (b"PK\x01\x02", 24)):  # uncompressed size: local, central header
+        i = b.find(sig)
+        b[i + off:i + off + 4] = struct.pack("<I", 1000)
+    return bytes(b)
+
+
+def png_header(width: int, height: int) -> str:
+    """A 33-byte PNG that claims width x height pixels (a decompression bomb's header), base64."""
+    import struct
+    import zlib
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return base64.b64encode(b"\x89PNG\r\n\x1a\n" + chunk).decode()
 
 
 def npy(a) -> bytes:
@@ -217,7 +241,8 @@ def test_bad_inputs_get_a_4xx_with_a_message(served):
          "instruction_embedding: expected 384 values, got 10"),
         (j(instruction="x", frame_embeddings=f, mode="bogus"), "application/json", 422, "mode: expected 'all' or 'last'"),
         (j(instruction="x", frame_embeddings=f, colour="red"), "application/json", 422, "unknown field(s) ['colour']"),
-        (j(instruction="x", images=[png]), "application/json", 400, "images[0]: not a decodable PNG/JPEG"),
+        (j(instruction="x", images=[png]), "application/json", 400, "images[0]: not a PNG/JPEG image (15 bytes)"),
+        (j(instruction="x", images=[png_header(8, 8)]), "application/json", 400, "images[0]: not a decodable PNG/JPEG"),
         (j(instruction="x", images=["%%%"]), "application/json", 400, "images[0]: not valid base64"),
         (npz(instruction=np.array("x"), images=np.zeros((2, 8, 8, 3), np.uint8)), "application/x-npz", 422,
          "images: this server cannot encode them"),
@@ -228,14 +253,48 @@ def test_bad_inputs_get_a_4xx_with_a_message(served):
          "instruction: expected a 0-d string array"),
         (b"x" * (1 << 20 + 1), "application/json", 413, "the limit is 1048576"),
         (bomb(), "application/x-npz", 413, "the .npz unpacks to 8000128 bytes, the limit is 4194304"),
+        (lying_bomb(), "application/x-npz", 400, "Bad CRC-32 for file 'frame_embeddings.npy'"),  # stops at 1,000
+        # JSON the parser itself refuses: nesting, integers of over 4300 digits, lone surrogates
+        ('{"instruction": "x", "frame_embeddings": ' + "[" * 5000 + "]" * 5000 + "}", "application/json", 400,
+         "JSON nested too deeply"),
+        ('{"instruction": "x", "frame_embeddings": [[' + "7" * 5000 + "]]}", "application/json", 400,
+         "not valid JSON"),
+        ('{"instruction": "\\ud800 open", "frame_embeddings": ' + json.dumps(f) + "}", "application/json", 422,
+         "instruction: not valid Unicode"),
+        (j(instruction="x" * 5000, frame_embeddings=f), "application/json", 413, "5000 characters, the limit is 4096"),
+        (j(instruction_embedding=[[1.0, 2.0], [3.0]], frame_embeddings=f), "application/json", 422,
+         "instruction_embedding: not a rectangular array"),
+        (j(instruction_embedding=np.zeros((2, 192)).tolist(), frame_embeddings=f), "application/json", 422,
+         "instruction_embedding: expected a 1-D array of numbers (or one row of them), got shape [2, 192]"),
+        (j(instruction="x", frame_embeddings=np.full((3, 24), 1e30).tolist()), "application/json", 422,
+         "the model's output is not finite for these values (largest |value| 1e+30)"),
+        (npz(frame_embeddings=np.zeros((2, 24), np.float32)), "application/x-npy", 400,
+         "this is a zip (.npz) archive, not an .npy array; send it as application/x-npz"),
+        (j(instruction="x", images=[png_header(100000, 100000)]), "application/json", 413,
+         "decode to more than 4194304 bytes"),
+        (j(instruction="x", images=[base64.b64encode(b"BM" + bytes(60)).decode()]), "application/json", 400,
+         "images[0]: not a PNG/JPEG image"),
     ]
     for body, ctype, status, needle in cases:
         r = post(url, body if isinstance(body, bytes) else body.encode(), ctype)
         assert r.status_code == status, (needle, r.status_code, r.text)
         assert needle in r.json()["error"], (needle, r.json())
+    r = httpx.post(url + "/reward?instruction=%ff", content=npy(np.zeros((2, 24), np.float32)),
+                   headers={"content-type": "application/x-npy"})
+    assert r.status_code == 400 and "query string: not valid UTF-8" in r.json()["error"]
+    # a client that stalls mid-body gets 408 after --body-timeout-s (2 s here), not a connection held forever
+    with socket.create_connection(("127.0.0.1", int(url.rsplit(":", 1)[1])), timeout=30) as sock:
+        sock.sendall(b"POST /reward HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
+                     b"Content-Length: 100\r\n\r\n{\"instr")
+        t0 = time.time()
+        reply = sock.recv(4096).decode()
+        assert reply.startswith("HTTP/1.1 408") and "no part of the request body came for 2 s" in reply, reply
+        assert 1.5 < time.time() - t0 < 20
     assert httpx.get(url + "/reward").status_code == 405
     assert httpx.get(url + "/nothing").status_code == 404
+    assert httpx.get(url + "/docs").status_code == 404  # no docs that could not describe /reward
     assert httpx.get(url + "/health").status_code == 200  # still serving
+    assert "Traceback" not in open(served[3] / "server.log").read()  # no request above was a bug
 
 
 def test_shutdown_finishes_requests_in_flight(served):
@@ -325,3 +384,66 @@ def test_images_through_the_models_dinov2_in_process(tmp_path):
         np.testing.assert_allclose(r.json()["progress"], want, atol=1e-6, rtol=0)
     assert small.status_code == 422 and "20x36 pixels, smaller than the encoder's 28x28 centre crop" in small.json()["error"]
     assert info.json()["frame_encoder"]["available"] and info.json()["frame_encoder"]["name"] == "dinov2-vit-d8p14-crop28"
+
+
+def test_internal_errors_are_logged_and_a_forced_stop_answers_503(served, caplog):
+    """A bug in answering a request is a 500 with its message and a traceback in the server's log; a request
+    cancelled by a forced shutdown gets 503, not a dropped connection."""
+    import asyncio
+    import logging
+
+    from rewind_jax.serve import RewardService, ServeConfig, create_app
+    from rewind_jax.serve.service import reward_response
+
+    _, folder, model, _ = served
+    service = RewardService(model, ServeConfig(warmup=False), text_encoder="none")
+
+    async def broken(req):
+        raise RuntimeError("a bug")
+
+    service.reward = broken
+    body = json.dumps({"instruction": "open-drawer", "frame_embeddings": [[0.0] * 24]}).encode()
+    with caplog.at_level(logging.ERROR, logger="uvicorn.error"):
+        status, _, payload = asyncio.run(reward_response(service, body, "application/json", "", {}))
+    assert status == 500 and json.loads(payload) == {"error": "internal error: RuntimeError: a bug"}
+    assert "POST /reward: internal error" in caplog.text and "RuntimeError: a bug" in caplog.text
+
+    app = create_app(RewardService(model, ServeConfig(warmup=False), text_encoder="none"))
+    sent = []
+
+    async def go():
+        async def receive():  # the body never comes
+            await asyncio.sleep(3600)
+
+        async def send(msg):
+            sent.append(msg)
+
+        scope = {"type": "http", "method": "POST", "path": "/reward", "headers": [], "query_string": b""}
+        task = asyncio.ensure_future(app(scope, receive, send))
+        await asyncio.sleep(0.05)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    asyncio.run(go())
+    assert sent[0]["status"] == 503 and json.loads(sent[1]["body"]) == {"error": "the server is shutting down"}
+
+
+def test_an_npz_member_is_never_inflated_past_its_declared_size():
+    """The declared sizes are checked against the limit; a member that lies about its size is read only to it."""
+    import tracemalloc
+
+    from rewind_jax.serve.config import ApiError
+    from rewind_jax.serve.parsing import load_npz
+
+    body = lying_bomb(rows=100_000)  # 100 MB of zeros in a ~100 kB body
+    tracemalloc.start()
+    try:
+        with pytest.raises(Exception) as e:
+            load_npz(body, max_unpacked=1 << 20)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert not isinstance(e.value, ApiError) or "declares" in e.value.message
+    assert "CRC" in str(e.value) or "declares" in str(e.value)
+    assert peak < 8 << 20, peak  # not the 100 MB it inflates to

@@ -22,8 +22,11 @@ Endpoints:
 - ``GET /health``; ``GET /info``: the model card's fields and this server's limits.
 
 Bad requests get a 4xx with {"error": message} naming the field: 400 unreadable body (JSON, .npz, .npy,
-base64, image), 413 too large, 415 unknown content type, 422 wrong shapes, dtypes, values or fields, 503
-shutting down or queue full.
+base64, image, query string), 408 a body that stalls for ``--body-timeout-s``, 413 too large (the body,
+an .npz or images that would unpack past 4x ``--max-body-mb``, more than ``--max-frames`` frames, an
+instruction of over 4,096 characters), 415 unknown content type, 422 wrong shapes, dtypes, values
+(non-finite, or too large for a finite answer) or fields, 503 shutting down or queue full. ``task`` is
+accepted as another name for ``instruction``. A 500 is a bug: its traceback goes to the server's log.
 
 Dynamic batching: each request becomes model rows (clips of num_frames frames); a single worker gathers
 the rows of concurrent requests, up to ``--max-batch`` rows or ``--max-wait-ms`` after the first, into

@@ -2,8 +2,10 @@
 ``create_app``) and the command ``python -m rewind_jax.serve`` (``main``)."""
 
 import argparse
+import asyncio
 import contextlib
 import json
+import logging
 import sys
 import time
 import urllib.parse
@@ -26,7 +28,16 @@ class RewardApp:
         if scope["type"] != "http" or scope["method"] != "POST" or scope["path"] != "/reward":
             return await self.fastapi(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
-        status, media, payload = await self._respond(scope, receive, headers)
+        try:
+            status, media, payload = await self._respond(scope, receive, headers)
+        except asyncio.CancelledError:  # a forced shutdown (a second Ctrl-C): tell the client, then stop
+            with contextlib.suppress(Exception):
+                body = json.dumps({"error": "the server is shutting down"}).encode()
+                await send({"type": "http.response.start", "status": 503,
+                            "headers": [(b"content-type", b"application/json"),
+                                        (b"content-length", str(len(body)).encode())]})
+                await send({"type": "http.response.body", "body": body})
+            raise
         if status is None:
             return  # the client went away
         await send({"type": "http.response.start", "status": status,
@@ -43,7 +54,10 @@ class RewardApp:
                 return err(413, f"body of {int(cl)} bytes, the limit is {self.limit} (--max-body-mb)")
         chunks, size = [], 0
         while True:
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), self.service.cfg.body_timeout_s)
+            except asyncio.TimeoutError:
+                return err(408, f"no part of the request body came for {self.service.cfg.body_timeout_s:g} s")
             if msg["type"] == "http.disconnect":
                 return None, None, None
             chunk = msg.get("body", b"")
@@ -54,7 +68,10 @@ class RewardApp:
             if not msg.get("more_body", False):
                 break
         body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
-        query = dict(urllib.parse.parse_qsl(scope.get("query_string", b"").decode("latin-1")))
+        try:
+            query = dict(urllib.parse.parse_qsl(scope.get("query_string", b"").decode("latin-1"), errors="strict"))
+        except UnicodeDecodeError as e:
+            return err(400, f"query string: not valid UTF-8 after percent-decoding ({e.reason})")
         return await reward_response(self.service, body, headers.get("content-type", ""), headers.get("accept", ""),
                                      query)
 
@@ -73,10 +90,12 @@ def create_app(service: RewardService) -> RewardApp:
         finally:
             await service.batcher.stop()
 
-    app = FastAPI(title="rewind-jax reward server", lifespan=lifespan)
+    # no /docs or /openapi.json: POST /reward is answered outside FastAPI's routing, so they could not describe it
+    app = FastAPI(title="rewind-jax reward server", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
 
     @app.exception_handler(Exception)
-    async def _internal(request, exc: Exception):  # a bug, not a bad request: say so without crashing
+    async def _internal(request, exc: Exception):  # a bug, not a bad request: say so, log it, do not crash
+        logging.getLogger("uvicorn.error").exception(f"{request.method} {request.url.path}: internal error")
         return JSONResponse({"error": f"internal error: {type(exc).__name__}: {exc}"}, status_code=500)
 
     @app.get("/health")
@@ -113,6 +132,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-batching", action="store_true", help="one device call per request")
     p.add_argument("--max-body-mb", type=float, default=ServeConfig.max_body_bytes / (1 << 20))
     p.add_argument("--max-frames", type=int, default=ServeConfig.max_frames)
+    p.add_argument("--body-timeout-s", type=float, default=ServeConfig.body_timeout_s,
+                   help="408 for a request whose body stalls this long")
     p.add_argument("--text-encoder", default="auto", help="'auto' (the model's, if available here), 'none', or a "
                    "checkpoint folder / Hub id")
     p.add_argument("--frame-weights", default=None, help="DINOv2 weights for image inputs, if not where recorded")
@@ -120,7 +141,8 @@ def main(argv=None) -> int:
     p.add_argument("--log-level", default="info")
     a = p.parse_args(argv)
     cfg = ServeConfig(max_batch=a.max_batch, max_wait_ms=a.max_wait_ms, batching=not a.no_batching,
-                      max_body_bytes=int(a.max_body_mb * (1 << 20)), max_frames=a.max_frames, warmup=not a.no_warmup)
+                      max_body_bytes=int(a.max_body_mb * (1 << 20)), max_frames=a.max_frames, body_timeout_s=a.body_timeout_s,
+                      warmup=not a.no_warmup)
     try:
         model = RewardModel.from_pretrained(a.model)
         service = RewardService(model, cfg, text_encoder=a.text_encoder, frame_weights=a.frame_weights)

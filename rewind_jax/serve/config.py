@@ -21,6 +21,8 @@ class ServeConfig:
     """Most frames in one request."""
     max_queue_rows: int = 1 << 16
     """Rows waiting before new requests get 503."""
+    body_timeout_s: float = 30.0
+    """Longest wait for the next part of a request body before the request gets 408 (a stalled client)."""
     warmup: bool = True
     """Compile every batch size at start-up (else the first call of each size compiles)."""
 

@@ -6,6 +6,7 @@ import collections
 import dataclasses
 import io
 import json
+import logging
 
 import numpy as np
 
@@ -82,7 +83,8 @@ class RewardService:
             self._text_cache.move_to_end(text)
             return self._text_cache[text]
         if self.text_encoder is None:
-            raise ApiError(422, f"instruction {text!r} is not one of the model's training instructions and this server "
+            shown = repr(text) if len(text) <= 120 else repr(text[:120]) + f" (+{len(text) - 120} characters)"
+            raise ApiError(422, f"instruction {shown} is not one of the model's training instructions and this server "
                                 f"has no text encoder ({self.text_encoder_error}); send instruction_embedding "
                                 f"({e} floats, {self.model.text_encoder_name})")
         v = np.asarray(await self._in_device_thread(lambda: np.asarray(self.text_encoder([text]))), np.float32)[0]
@@ -124,6 +126,9 @@ class RewardService:
         idx, row_of, pos = plan_rows(n, self.model.num_frames, req["mode"])
         out = await self.batcher.submit(frames, text, idx)
         vals = out[row_of, pos].astype(np.float32)
+        if not np.all(np.isfinite(vals)):  # finite inputs too large for float32 arithmetic (|x| ~ 1e20 and up)
+            raise ApiError(422, f"{req['clip_kind']}: the model's output is not finite for these values (largest "
+                                f"|value| {float(np.max(np.abs(req['clip']))):.3g}); send the encoder's embeddings")
         res = {"reward": float(vals[-1]), "num_frames": n, "mode": req["mode"]}
         if req["mode"] == "all":
             res["progress"] = vals
@@ -144,10 +149,11 @@ async def reward_response(service: RewardService, body: bytes, content_type: str
             return 200, "application/x-npy", buf.getvalue()
         if "progress" in res:
             res["progress"] = res["progress"].tolist()
-        return 200, "application/json", json.dumps(res).encode()
+        return 200, "application/json", json.dumps(res, allow_nan=False).encode()
     except ApiError as e:
         return e.status, "application/json", json.dumps({"error": e.message}).encode()
-    except Exception as e:  # noqa: BLE001 - a bug, not a bad request: say so without crashing
+    except Exception as e:  # noqa: BLE001 - a bug, not a bad request: say so, log it, do not crash
+        logging.getLogger("uvicorn.error").exception("POST /reward: internal error")
         return 500, "application/json", json.dumps({"error": f"internal error: {type(e).__name__}: {e}"}).encode()
 
 
