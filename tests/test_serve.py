@@ -447,3 +447,16 @@ def test_an_npz_member_is_never_inflated_past_its_declared_size():
     assert not isinstance(e.value, ApiError) or "declares" in e.value.message
     assert "CRC" in str(e.value) or "declares" in str(e.value)
     assert peak < 8 << 20, peak  # not the 100 MB it inflates to
+
+
+def test_image_sizes_are_read_from_png_and_jpeg_headers():
+    import cv2
+
+    from rewind_jax.serve.parsing import image_size
+
+    im = np.zeros((37, 53, 3), np.uint8)
+    for ext, params in ((".png", []), (".jpg", []), (".jpg", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])):
+        assert image_size(cv2.imencode(ext, im, params)[1].tobytes()) == (53, 37), (ext, params)
+    assert image_size(cv2.imencode(".bmp", im)[1].tobytes()) is None
+    assert image_size(b"\xff\xd8\xff\xe0\x00") is None  # a JPEG cut inside its first segment
+    assert image_size(base64.b64decode(png_header(100000, 7))) == (100000, 7)
