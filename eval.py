@@ -77,6 +77,10 @@ class RewardArgs:
     mean prefix reward"""
     drop_first_prefix: bool = False
     """drop the 1-frame prefix before the correlations (the release does)"""
+    protocol: Literal["prefix", "release"] = "prefix"
+    """'prefix': a video's curve is the reward of every prefix (the paper's definition); 'release': the release's
+    own evaluation (one clip of the whole video, subsampled or front-padded, and the model's output at each of
+    its positions, the first dropped), so the numbers compare like for like with the release's"""
     chunk_size: int = 64
     """(trajectory, instruction) pairs per compiled reward call"""
 
@@ -202,7 +206,8 @@ def run_reward(a: RewardArgs) -> dict:
 
     results = {split: evaluate_reward(rm.device_prefix_rewards, demo, roll, chunk_size=a.chunk_size,
                                       video_score=a.video_score, drop_first_prefix=a.drop_first_prefix,
-                                      final_fn=rm.device_final_rewards)
+                                      final_fn=rm.device_final_rewards, protocol=a.protocol,
+                                      num_frames=rm.num_frames)
                for split, (demo, roll) in stores.items()}
     out = a.out or os.path.join(a.ckpt, "eval")
     report = reward_report(results, checkpoint, splits)

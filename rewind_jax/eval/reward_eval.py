@@ -100,6 +100,19 @@ def _store_trajectories(store) -> list[np.ndarray]:
     return [store.trajectory(k) for k in range(store.num_trajectories)]
 
 
+PROTOCOLS = ("prefix", "release")
+
+
+def release_clip(traj: np.ndarray, num_frames: int) -> np.ndarray:
+    """The one clip the release's evaluation (utils.generate_rewind_data) feeds the model for a whole
+    video: a longer video subsampled at ``np.linspace(0, T - 1, num_frames).astype(int)``, a shorter one
+    padded with copies of its FIRST frame in front (its training pads the last frame at the end)."""
+    t = len(traj)
+    if t >= num_frames:
+        return traj[np.linspace(0, t - 1, num_frames).astype(int)]
+    return np.concatenate([np.repeat(traj[:1], num_frames - t, axis=0), traj])
+
+
 def _instr_name(store, row: int) -> str:
     text = store.instruction_texts[row] if row < len(store.instruction_texts) else ""
     return text if text else f"instruction {row}"
@@ -116,6 +129,8 @@ def evaluate_reward(
     drop_first_prefix: bool = False,
     keep_curves: bool = True,
     final_fn: RewardFn | None = None,
+    protocol: str = "prefix",
+    num_frames: int | None = None,
 ) -> dict:
     """Compute every reward metric of the paper (§9) on one demo store (+ optional rollouts).
 
@@ -135,6 +150,16 @@ def evaluate_reward(
       keep_curves: include "reward_curves" (matched-instruction prefix rewards) for figures.
       final_fn: optional whole-trajectory reward (see the module docstring) for the confusion matrix's
         mismatched pairs, whose curves no metric uses; the results are the same.
+      protocol: "prefix" (default): a video's reward curve is the reward of each of its prefixes, each
+        resampled to the model's frames as in training (the paper's R(o_0..o_t, z)). "release": the
+        release's evaluation, so numbers compare with its own: each video becomes ONE clip of
+        ``num_frames`` (``release_clip``) and its curve is the model's output at each of the clip's
+        positions (with a causal model, the prefix rewards of that clip), the first dropped before the
+        correlations (``drop_first_prefix`` is set); the confusion matrix and the rollout ranking read the
+        clip's last position. It does not copy the release's data choices: it scores every demo (the
+        release takes the first 5 trajectories of a task whose names are digits), and a constant curve
+        scores rho 0 (the release's gives NaN).
+      num_frames: the model's frames per clip; needed for protocol "release".
     Returns:
       JSON-ready dict: "schema", "tasks", "n_demos", "demo_alignment", "confusion" {"tasks",
       "matrix", "summary"}, "rollout_ranking" (or None), "input_robustness" (or None), "settings",
@@ -142,12 +167,21 @@ def evaluate_reward(
     """
     if video_score not in ("final", "mean"):
         raise ValueError(f"video_score: expected 'final' or 'mean', found {video_score!r}")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol: expected one of {PROTOCOLS}, found {protocol!r}")
+    if protocol == "release":
+        if not num_frames or num_frames < 2:
+            raise ValueError(f"protocol 'release': num_frames (the model's frames per clip) must be >= 2, "
+                             f"found {num_frames!r}")
+        drop_first_prefix = True
     demos = [k for k in range(demo_store.num_trajectories) if demo_store.outcomes[k] == "demo"]
     if not demos:
         raise ValueError(f"demo_store: no trajectory with outcome 'demo' (found {sorted(set(demo_store.outcomes))})")
     if rollout_store is not None:
         demo_store.check_compatible(rollout_store, where="evaluate_reward(demo_store, rollout_store)")
     trajs = _store_trajectories(demo_store)
+    as_clip = (lambda ts: [release_clip(t, num_frames) for t in ts]) if protocol == "release" else (lambda ts: ts)
+    trajs = as_clip(trajs)
     demo_task = np.array([int(demo_store.traj_task[k]) for k in demos])
     tasks = sorted(set(demo_task.tolist()))  # confusion rows/cols: tasks that have demos
     col_of = {t: i for i, t in enumerate(tasks)}
@@ -168,7 +202,7 @@ def evaluate_reward(
             roles.append(("heldout", k, t, row))
 
     r_store = rollout_store if rollout_store is not None else demo_store
-    r_trajs = trajs if rollout_store is None else _store_trajectories(rollout_store)
+    r_trajs = trajs if rollout_store is None else as_clip(_store_trajectories(rollout_store))
     rollouts = [k for k in range(r_store.num_trajectories) if r_store.outcomes[k] in M.OUTCOME_ORDER]
     offset = len(trajs) if rollout_store is not None else 0
     all_trajs = trajs + r_trajs if rollout_store is not None else trajs
@@ -221,7 +255,7 @@ def evaluate_reward(
         "confusion": {"tasks": task_names, "matrix": cm.tolist(), "summary": M.confusion_summary(cm)},
         "rollout_ranking": None,
         "input_robustness": None,
-        "settings": {"video_score": video_score, "drop_first_prefix": drop_first_prefix,
+        "settings": {"protocol": protocol, "video_score": video_score, "drop_first_prefix": drop_first_prefix,
                      "chunk_size": chunk_size, "time_multiple": time_multiple, "reward_calls": calls,
                      "pairs": len(roles)},
     }

@@ -149,6 +149,22 @@ def test_reward_command_line_default_out(setup):
         check_png(os.path.join(out, p))
 
 
+def test_reward_release_protocol_flag(setup, tmp_path):
+    """--protocol release scores one clip per video and says so in the report."""
+    out = str(tmp_path / "rel")
+    res = eval_cli.main(["reward", "--ckpt", setup["run"], "--data", setup["data"], "--out", out,
+                         "--protocol", "release"])
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    for split in res["splits"]:
+        st = m["splits"][split]["settings"]
+        assert st["protocol"] == "release" and st["drop_first_prefix"] is True
+    curves = json.load(open(os.path.join(out, "reward_curves.json")))
+    from rewind_jax.reward.handle import RewardModel
+
+    nf = RewardModel.load(setup["run"]).num_frames
+    assert {len(c["rewards"]) for c in curves["eval"]["demo"]} == {nf}  # every video one clip of the model's frames
+
+
 def test_reward_dims_mismatch_and_bad_inputs(setup, tmp_path):
     with pytest.raises(eval_cli.EvalError, match=r"--data .*bad\.emb\.h5.*frame_dim=6.*expects frame_dim=8"):
         eval_cli.main(["reward", "--ckpt", setup["run"], "--data", setup["bad"], "--out", str(tmp_path)])

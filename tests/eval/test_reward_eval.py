@@ -203,3 +203,53 @@ def test_errors_for_users():
     store = rollout_store()  # no "demo" trajectories
     with pytest.raises(ValueError, match="outcome 'demo'"):
         evaluate_reward(FakeReward(), store)
+
+
+def test_release_protocol_scores_the_models_outputs_on_one_clip_per_video(tmp_path):
+    """protocol='release' = the release's generate_rewind_data: one clip per video (linspace-subsampled, or
+    front-padded with its first frame), the model's output at each position (first dropped) for the
+    correlations, the last position for the confusion matrix. Checked against RewardModel.clip_outputs."""
+    import jax
+
+    from rewind_jax.eval.reward_eval import release_clip
+    from rewind_jax.reward import metrics as M
+    from rewind_jax.reward.handle import RewardModel
+    from tests.test_export import make_run
+
+    jax.config.update("jax_default_matmul_precision", "highest")
+    run, store_path = make_run(tmp_path / "r")
+    rm = RewardModel.load(run)
+    nf = rm.num_frames
+    rng = np.random.default_rng(0)
+    # videos shorter and longer than the clip, frames drifting so the outputs vary along the video
+    lengths = {"open-drawer": (nf - 3, 3 * nf + 1), "push-cube": (nf, 2 * nf + 5)}
+    trajs, tasks = [], []
+    for t, ls in lengths.items():
+        for n in ls:
+            trajs.append(np.cumsum(rng.normal(size=(n, rm.frame_dim)) * 0.3, axis=0).astype(np.float32))
+            tasks.append(t)
+    instr = {t: rm.instruction_embedding(t)[None] for t in lengths}
+    store = TrajectoryStore.build(trajs, tasks, instr, outcomes=["demo"] * len(trajs), task_order=list(lengths))
+    got = evaluate_reward(rm.device_prefix_rewards, store, final_fn=rm.device_final_rewards, protocol="release",
+                          num_frames=nf)
+    assert got["settings"]["protocol"] == "release" and got["settings"]["drop_first_prefix"]
+    clips = np.stack([release_clip(store.trajectory(k), nf) for k in range(len(trajs))])
+    assert np.array_equal(clips[0][:3], np.repeat(store.trajectory(0)[:1], 3, axis=0))  # front pad, first frame
+    assert np.array_equal(clips[1], store.trajectory(1)[np.linspace(0, 3 * nf, nf).astype(int)])
+    text = np.stack([instr[t][0] for t in tasks])
+    out = np.asarray(rm.clip_outputs(clips, text), np.float64)  # (videos, nf): the release's per-position outputs
+    want = M.demo_alignment([o[1:] for o in out], np.array([0, 0, 1, 1]), store.task_names)
+    assert got["demo_alignment"]["pearson"] == pytest.approx(want["pearson"], abs=1e-5)
+    assert got["demo_alignment"]["spearman"] == pytest.approx(want["spearman"], abs=1e-5)
+    for k in range(len(trajs)):  # the curve is the clip's outputs, whatever the video's length
+        np.testing.assert_allclose(got["reward_curves"]["demo"][k]["rewards"], out[k], atol=2e-5)
+    other = np.stack([instr[t][0] for t in reversed(tasks)])  # every video under the other task's text
+    cross = np.asarray(rm.clip_outputs(clips, other), np.float64)[:, -1]
+    m = np.array(got["confusion"]["matrix"])
+    np.testing.assert_allclose(np.diag(m), [out[:2, -1].mean(), out[2:, -1].mean()], atol=1e-5)
+    np.testing.assert_allclose([m[0, 1], m[1, 0]], [cross[:2].mean(), cross[2:].mean()], atol=1e-5)
+    # the default protocol scores prefixes instead: a different curve for the long videos
+    prefix = evaluate_reward(rm.device_prefix_rewards, store, protocol="prefix")
+    assert len(prefix["reward_curves"]["demo"][1]["rewards"]) == 3 * nf + 1
+    with pytest.raises(ValueError, match="num_frames"):
+        evaluate_reward(rm.device_prefix_rewards, store, protocol="release")
