@@ -52,7 +52,10 @@ run_named() {  # one benchmark by name
     mkdir -p "$RES/protocol"; cp -r "$po/pipeline_summary.json" "$po/reward/eval" "$po/online/curves" "$RES/protocol/" 2>/dev/null
     cp "$po/reward/config.json" "$RES/protocol/reward.config.json" 2>/dev/null
     for d in reward offline online/reach-wall/seed0 online/rewind/reach-wall/seed0; do
-      cp "$po/$d/metrics.jsonl" "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done ;;
+      cp "$po/$d/metrics.jsonl" "$RES/protocol/${d%%/*}.metrics.jsonl" 2>/dev/null; done
+    # the same checkpoint scored as the release scores it (issue 29's like-for-like comparison)
+    [ -d "$po/reward/eval" ] && run protocol_release ${PROTOCOL_RELEASE_LIMIT:-60} python3 eval.py reward \
+      --ckpt "$po/reward" --data "$po/data" --protocol release --out "$RES/protocol/release_protocol" ;;
   # a slice of the Fig. 5 grid (issue 31), e.g. FIG5_ARGS="--online-tasks reach-wall,door-lock --online-seeds 0";
   # every stage resumes, so the same command on a machine still warm continues where a cut call stopped
   fig5) run fig5 ${FIG5_LIMIT:-540} python3 -m rewind_jax.pipeline --preset paper-state-fig5 --out runs/fig5 ${FIG5_ARGS:-}
