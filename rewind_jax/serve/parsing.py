@@ -201,6 +201,8 @@ def parse_request(body: bytes, content_type: str, query: dict, max_unpacked: int
                                                            and body.startswith(_NPY_MAGIC)):
         try:
             arr = load_npy(body)
+        except ApiError:
+            raise
         except Exception as e:  # noqa: BLE001
             raise ApiError(400, f"body: not a readable .npy array ({type(e).__name__}: {e})") from e
         kind = query.get("input") or ("images" if arr.dtype == np.uint8 and arr.ndim == 4 else "frame_embeddings")
