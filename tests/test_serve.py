@@ -287,7 +287,17 @@ def test_bad_inputs_get_a_4xx_with_a_message(served):
         sock.sendall(b"POST /reward HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
                      b"Content-Length: 100\r\n\r\n{\"instr")
         t0 = time.time()
-        reply = sock.recv(4096).decode()
+        reply = b""
+        while True:  # the headers, then as many body bytes as they announce (they may come in two segments)
+            head, _, body = reply.partition(b"\r\n\r\n")
+            n = [int(h.split(b":")[1]) for h in head.split(b"\r\n") if h.lower().startswith(b"content-length:")]
+            if n and len(body) >= n[0]:
+                break
+            chunk = sock.recv(4096)
+            if not chunk:
+                break
+            reply += chunk
+        reply = reply.decode()
         assert reply.startswith("HTTP/1.1 408") and "no part of the request body came for 2 s" in reply, reply
         assert 1.5 < time.time() - t0 < 20
     assert httpx.get(url + "/reward").status_code == 405
