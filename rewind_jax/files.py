@@ -3,11 +3,10 @@
 The package's file writers (stores, labelled transitions, run configs, reward reports, annotated datasets,
 release .pth exports, calibrations) go through :func:`atomic_path`: it hands out a temporary name in the
 target's own folder (so the final rename stays on one file system), renames it onto the target when the
-block ends cleanly, and removes it when the block raises, leaving the old file untouched. The new file gets the
-permissions a plain ``open(path, "w")`` would give it (the replaced file's, else 0o666 less the umask), not
-``mkstemp``'s private 0o600. (A model folder is
-written whole into a temporary folder and swapped into place by ``export.py``.) Ground floor: imports
-nothing of the package.
+block ends cleanly, and removes it when the block raises, leaving the old file untouched. The new file gets
+the permissions a plain ``open(path, "w")`` would give it (the replaced file's, else 0o666 less the umask),
+not ``mkstemp``'s private 0o600. (A model folder is written whole into a temporary folder and swapped into
+place by ``export.py``.) Ground floor: imports nothing of the package.
 """
 
 from __future__ import annotations
@@ -53,12 +52,9 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     fd, tmp = tempfile.mkstemp(prefix=".tmp_", suffix=os.path.splitext(path)[1] if suffix is None else suffix,
                                dir=folder)
     os.close(fd)
-    try:  # a writer that sets its own mode (shutil.copy2) still can
-        os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode) if os.path.exists(path) else default_mode())
-    except BaseException:
-        os.remove(tmp)
-        raise
     try:
+        # the replaced file's mode, else open()'s; a writer that sets its own (shutil.copy2) still can
+        os.chmod(tmp, stat.S_IMODE(os.stat(path).st_mode) if os.path.exists(path) else default_mode())
         yield tmp
         os.replace(tmp, path)
     finally:

@@ -51,10 +51,10 @@ def feature_stats(x: np.ndarray, quantiles: bool) -> dict[str, list]:
     from E[x^2] - E[x]^2 and the quantiles from ``histogram_quantile``; without (v2.1's writers) numpy's
     min / max / mean / std of the float32 values. Under 2 frames the quantiles are the mean, as LeRobot's."""
     x = np.asarray(x, np.float32).reshape(-1)
-    out = {"min": [float(x.min())], "max": [float(x.max())], "mean": [float(np.mean(x))]}
+    mean = np.mean(x)
+    out = {"min": [float(x.min())], "max": [float(x.max())], "mean": [float(mean)]}
     if quantiles and len(x) >= 2:
-        mean, mean_sq = np.mean(x), np.mean(x * x)
-        out["std"] = [float(np.sqrt(np.maximum(np.float32(0), mean_sq - mean * mean)))]
+        out["std"] = [float(np.sqrt(np.maximum(np.float32(0), np.mean(x * x) - mean * mean)))]
     else:
         out["std"] = [float(np.std(x))]
     out["count"] = [int(len(x))]
@@ -208,7 +208,6 @@ class DatasetWriter:
         names = t.column_names
         at = names.index(drop[0]) if drop else next(
             (j for j, c in enumerate(names) if c.startswith("meta/episodes/")), len(names))
-        at -= sum(1 for c in names[:at] if c in drop)
         t = t.drop_columns(drop)
         for feat in (REWARD_KEY, PROGRESS_KEY):
             for stat in per_ep[eps[0]][feat]:

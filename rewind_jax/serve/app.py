@@ -32,17 +32,11 @@ class RewardApp:
             status, media, payload = await self._respond(scope, receive, headers)
         except asyncio.CancelledError:  # a forced shutdown (a second Ctrl-C): tell the client, then stop
             with contextlib.suppress(Exception):
-                body = json.dumps({"error": "the server is shutting down"}).encode()
-                await send({"type": "http.response.start", "status": 503,
-                            "headers": [(b"content-type", b"application/json"),
-                                        (b"content-length", str(len(body)).encode())]})
-                await send({"type": "http.response.body", "body": body})
+                await _send(send, 503, "application/json", json.dumps({"error": "the server is shutting down"}).encode())
             raise
         if status is None:
             return  # the client went away
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", media.encode()), (b"content-length", str(len(payload)).encode())]})
-        await send({"type": "http.response.body", "body": payload})
+        await _send(send, status, media, payload)
 
     async def _respond(self, scope, receive, headers):
         err = lambda status, msg: (status, "application/json", json.dumps({"error": msg}).encode())  # noqa: E731
@@ -74,6 +68,13 @@ class RewardApp:
             return err(400, f"query string: not valid UTF-8 after percent-decoding ({e.reason})")
         return await reward_response(self.service, body, headers.get("content-type", ""), headers.get("accept", ""),
                                      query)
+
+
+async def _send(send, status: int, media: str, payload: bytes) -> None:
+    """One whole ASGI response."""
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", media.encode()), (b"content-length", str(len(payload)).encode())]})
+    await send({"type": "http.response.body", "body": payload})
 
 
 def create_app(service: RewardService) -> RewardApp:
