@@ -81,6 +81,11 @@ class RewardArgs:
     """'prefix': a video's curve is the reward of every prefix (the paper's definition); 'release': the release's
     own evaluation (one clip of the whole video, subsampled or front-padded, and the model's output at each of
     its positions, the first dropped), so the numbers compare like for like with the release's"""
+    frame_dtype: Literal["auto", "float16", "float32"] = "auto"
+    """dtype of the frames as scored: 'auto' keeps each store's own dtype and imports a release .h5 by frame
+    width (float32 below 256-D, else float16, as `python -m rewind_jax.data.release h5` stores them);
+    'float32' scores a release file's 768-D DINOv2 frames unrounded (float16 import shifts the metrics by
+    about 1e-4). The report's data section records the dtype each split was scored in"""
     chunk_size: int = 64
     """(trajectory, instruction) pairs per compiled reward call"""
 
@@ -150,7 +155,8 @@ def parse(argv: list[str]) -> RewardArgs | CurvesArgs | PolicyArgs:
 
 # -- reward ---------------------------------------------------------------------------------------
 def resolve_reward_inputs(a: RewardArgs) -> dict[str, dict[str, Optional[str]]]:
-    """{split: {"demos": path, "rollouts": path or None}} from --data / --rollouts / --train-data."""
+    """{split: {"demos": path, "rollouts": path or None}} from --data / --rollouts / --train-data
+    (run_reward adds "frame_dtype": the dtype each store was scored in)."""
     rollouts, train = a.rollouts, a.train_data
     if os.path.isdir(a.data):
         paths = {k: os.path.join(a.data, f) for k, f in DATA_FILES.items()}
@@ -196,13 +202,14 @@ def run_reward(a: RewardArgs) -> dict:
     stores = {}
     for split, p in splits.items():
         flag = "data" if split == "eval" else "train-data"
-        demo = open_store(p["demos"], flag)
+        demo = open_store(p["demos"], flag, a.frame_dtype)
         check_store_dims(demo, rm, flag, p["demos"], a.ckpt)
         roll = None
         if p["rollouts"]:
-            roll = open_store(p["rollouts"], "rollouts")
+            roll = open_store(p["rollouts"], "rollouts", a.frame_dtype)
             check_store_dims(roll, rm, "rollouts", p["rollouts"], a.ckpt)
         stores[split] = (demo, roll)
+        p["frame_dtype"] = {"demos": demo.frames.dtype.name, "rollouts": roll.frames.dtype.name if roll else None}
 
     results = {split: evaluate_reward(rm.device_prefix_rewards, demo, roll, chunk_size=a.chunk_size,
                                       video_score=a.video_score, drop_first_prefix=a.drop_first_prefix,

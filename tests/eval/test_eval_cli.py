@@ -286,3 +286,50 @@ def test_reward_refuses_a_best_checkpoint_selected_on_eval(setup, tmp_path):
     res = eval_cli.main(["reward", "--ckpt", str(old), "--data", setup["data"], "--out", str(tmp_path / "e"),
                          "--which", "last"])
     assert res["checkpoint"]["which"] == "last" and res["checkpoint"]["short"] == "last step 4"
+
+
+def test_reward_frame_dtype_of_a_release_file(tmp_path):
+    """--frame-dtype float32 scores a release .h5's wide (DINOv2-like) frames unrounded: equal to scoring the
+    file converted with `python -m rewind_jax.data.release h5 --frame-dtype float32`; the default ('auto')
+    equals the float16 conversion; the two differ, and the report says which dtype each split was scored in."""
+    import h5py
+
+    from rewind_jax.data.release import main as release_main
+
+    fd, td = 256, 384  # the release layout holds MiniLM (384-D) instructions
+    r = np.random.default_rng(5)
+    path = str(tmp_path / "metaworld_eval.h5")
+    with h5py.File(path, "w") as f:
+        for j, task in enumerate(("reach", "push", "soccer")):
+            g = f.create_group(task)
+            g.create_dataset("minilm_lang_embedding", data=r.standard_normal((1, td)).astype(np.float32))
+            for i in range(2):  # smooth frames with fine detail that float16 rounds
+                t = np.linspace(0, 1, 9 + 3 * i + j)[:, None]
+                g.create_dataset(str(i), data=(t * r.standard_normal(fd) + 1.3 + 1e-3 * r.standard_normal(
+                    (len(t), fd))).astype(np.float32))
+    run = str(tmp_path / "run")
+    train_reward(RewardModelConfig(frame_dim=fd, text_dim=td, d_model=16, num_heads=2, num_layers=1, ff_dim=32,
+                                   head_dim=8), ClipSamplerConfig(batch_size=8),
+                 RewardTrainConfig(steps=2, eval_every=2, log_every=2, steps_per_call=2),
+                 synthetic_store(**{**SYN, "frame_dim": fd, "text_dim": td}), run, progress=False)
+
+    def score(data, *flags):
+        out = str(tmp_path / f"out{len(os.listdir(tmp_path))}")
+        res = eval_cli.main(["reward", "--ckpt", run, "--data", data, "--out", out, "--which", "last", *flags])
+        curves = [np.asarray(c["rewards"]) for c in res["reward_curves"]["eval"]["demo"]]
+        return res, curves
+
+    for dtype in ("float32", "float16"):
+        release_main(["h5", path, str(tmp_path / f"{dtype}.emb.h5"), "--frame-dtype", dtype])
+    res32, c32 = score(path, "--frame-dtype", "float32")
+    res16, c16 = score(path)
+    _, ref32 = score(str(tmp_path / "float32.emb.h5"))
+    _, ref16 = score(str(tmp_path / "float16.emb.h5"))
+    assert res32["data"]["eval"]["frame_dtype"] == {"demos": "float32", "rollouts": None}
+    assert res16["data"]["eval"]["frame_dtype"] == {"demos": "float16", "rollouts": None}
+    assert len(c32) == 6
+    for a, b in zip(c32, ref32):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(c16, ref16):
+        np.testing.assert_array_equal(a, b)
+    assert max(np.abs(a - b).max() for a, b in zip(c32, c16)) > 1e-6  # float16 rounding moves the rewards
