@@ -75,6 +75,7 @@ LEGACY_VALUES: dict[str, Any] = {
     "merged_passes": "none",  # IQL: separate actor / critic / target passes before
     "instruction_store": None,  # online
     "action_chunk": 1,  # online, labelling
+    "chunk_return": "discounted",  # online, labelling: chunk rewards were discounted sums before
     "chunk_execution": "open_loop",
     "chunk_ensemble_m": 0.01,
     "batch_mix": "uniform",

@@ -160,7 +160,12 @@ def reset_chunks(ro: ChunkRollout, mask: jax.Array) -> ChunkRollout:
     return ro.replace(pos=jnp.where(mask, 0, ro.pos), ens=ensemble_reset(ro.ens, mask))
 
 
-def chunk_transitions(obs, actions, rewards, length, terminal, chunk_len: int, gamma: float, xp=np) -> dict:
+CHUNK_RETURNS = ("discounted", "release")
+"""How a chunk's per-step rewards become its row's reward and discount (``chunk_transitions``)."""
+
+
+def chunk_transitions(obs, actions, rewards, length, terminal, chunk_len: int, gamma: float, xp=np, *,
+                      chunk_return: str = "discounted", bonus: float = 0.0) -> dict:
     """Chunk-level transitions of one episode, one per start step t = 0 .. T-1 (stride 1).
 
     obs (T+1, O) = o_0..o_T, actions (T, A), rewards (T,) per-step rewards (reward of action t), all
@@ -176,6 +181,15 @@ def chunk_transitions(obs, actions, rewards, length, terminal, chunk_len: int, g
     - dones 1.0 where ``terminal`` and the episode ended inside the chunk (t + h_t == length);
     - discounts gamma^{h_t}: the TD target is rewards + discounts * (1 - dones) * V(next_obs).
 
+    ``chunk_return='release'`` makes rewards and discounts as the release's chunked replay buffers do
+    (metaworld_policy_training/offline_rl_algorithms/offline_replay_buffers.py, ``H5ReplayBuffer`` and
+    ``ActionChunkedReplayBuffer``): the UNDISCOUNTED sum of all H entries, where entries past the episode
+    end repeat the last real step's reward without its success bonus, plus ``bonus`` once when the chunk
+    reaches a successful end (``rewards`` hold the bonus on the terminal step, as ``action_rewards`` adds
+    it; ``bonus`` is that amount), and discounts gamma^H on every row (its online RLPD's
+    ``gamma ** valid_length`` with ``valid_length`` = H; its offline IQL bootstraps with gamma instead,
+    which the offline labeller writes). Obs, actions, next_obs and dones are the same in both.
+
     ``xp`` is numpy (offline labelling) or jax.numpy (inside the jitted online episode end; ``length``
     and ``terminal`` may then be traced). Returns float32 arrays of leading axis T.
     """
@@ -186,12 +200,20 @@ def chunk_transitions(obs, actions, rewards, length, terminal, chunk_len: int, g
     real = step < length
     a_idx = xp.clip(xp.minimum(step, length - 1), 0, T - 1)
     chunk = actions[a_idx].reshape(T, H * A)
-    w = np.power(np.float32(gamma), np.arange(H)).astype(np.float32)  # gamma^k
-    r = xp.where(real, w[None] * rewards[xp.minimum(step, T - 1)], 0.0).sum(axis=1)
     h = xp.clip(length - t, 1, H)
-    next_obs = obs[xp.minimum(t + h, obs.shape[0] - 1)]
     done = xp.logical_and(terminal, t + h >= length)
-    disc = xp.asarray(np.float32(gamma)) ** h
+    if chunk_return == "release":
+        last = xp.clip(length - 1, 0, T - 1)
+        base = rewards - xp.where(xp.logical_and(terminal, t == last), np.float32(bonus), 0.0)  # bonus off
+        r = base[xp.minimum(step, last)].sum(axis=1) + xp.where(done, np.float32(bonus), 0.0)
+        disc = xp.full((T,), np.float32(gamma) ** H, np.float32)
+    elif chunk_return == "discounted":
+        w = np.power(np.float32(gamma), np.arange(H)).astype(np.float32)  # gamma^k
+        r = xp.where(real, w[None] * rewards[xp.minimum(step, T - 1)], 0.0).sum(axis=1)
+        disc = xp.asarray(np.float32(gamma)) ** h
+    else:
+        raise ValueError(f"chunk_transitions: chunk_return={chunk_return!r}, expected one of {CHUNK_RETURNS}")
+    next_obs = obs[xp.minimum(t + h, obs.shape[0] - 1)]
     f32 = lambda x: x.astype(xp.float32)
     return {"obs": f32(obs[:T]), "actions": f32(chunk), "rewards": f32(r), "next_obs": f32(next_obs),
             "dones": f32(done), "discounts": f32(disc)}

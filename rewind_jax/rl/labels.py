@@ -10,14 +10,15 @@ sum_k T_k * n_instructions(task_k).
 
 With ``LabelConfig.action_chunk`` H > 1 the transitions are chunk-level (rl/chunking.chunk_transitions):
 one per step t, actions a_t..a_{t+H-1} flattened (padded past the end by repeating the last action),
-reward sum_k gamma^k r_{t+k}, next_obs at t+H (or the episode end), and a 'discounts' column gamma^h.
+reward sum_k gamma^k r_{t+k}, next_obs at t+H (or the episode end), and a 'discounts' column gamma^h
+(``LabelConfig.chunk_return='release'``: the release's undiscounted chunk sums and discount gamma).
 
 The policy observation is ``[instruction (E) | frame embedding (D) | proprio (P)]``; the release meant
 this layout, but a slicing bug dropped the proprio and half the image embedding.
 
 Transitions file (``transitions.h5``, format ``rewind-transitions`` v1): one dataset per array and an
 ``info`` JSON attribute that records how the labels were made (``success_bonus``, ``reward_source``,
-``action_chunk``, ``chunk_gamma``, the store metadata, the reward checkpoint). What reads the labels
+``action_chunk``, ``chunk_gamma``, ``chunk_return``, the store metadata, the reward checkpoint). What reads the labels
 checks them against its own config: ``check_transition_chunks`` (chunk length and discount) and
 ``check_success_bonus`` (the online phase's bonus against the labels'). The Koch recipe's chunked demos use
 the same file in their chunk-rows form (``CHUNK_ROW_KEYS``: ``step_actions`` + ``chunk_rows`` for ``actions``).
@@ -38,7 +39,7 @@ from rewind_jax.data.store import TrajectoryStore
 from rewind_jax.files import atomic_path
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.labeling import action_rewards
-from rewind_jax.rl.chunking import chunk_transitions
+from rewind_jax.rl.chunking import CHUNK_RETURNS, chunk_transitions
 
 LABEL_SOURCES = ("rewind", "sparse")
 FORMAT = "rewind-transitions"
@@ -70,10 +71,19 @@ class LabelConfig:
     10): actions a_t..a_{t+H-1} flattened (H * A; past the episode end the last action is repeated),
     reward = sum_k gamma^k r_{t+k} over the chunk's real steps, next_obs = o_{t+H} (or the last frame),
     discount gamma^h for the h real steps. The online phase must use the same --online.action-chunk."""
+    chunk_return: Literal["discounted", "release"] = "discounted"
+    """With action_chunk > 1, a chunk's reward and discount: 'discounted' = sum_k gamma^k r_{t+k} over its
+    real steps, discount gamma^h (the chunk's own return); 'release' = the release's chunked buffers: the
+    undiscounted sum of all H entries (past the episode end the last real step's reward, without the bonus,
+    repeated), the success bonus once, and discount gamma (its offline IQL bootstraps with gamma whatever
+    the chunk). Recorded in transitions.h5; the online phase's --online.chunk-return must match."""
 
     def __post_init__(self):
         if int(self.action_chunk) < 1:
             raise ValueError(f"LabelConfig.action_chunk: found {self.action_chunk}, expected >= 1")
+        if self.chunk_return not in CHUNK_RETURNS:
+            raise ValueError(f"LabelConfig.chunk_return: found {self.chunk_return!r}, expected one of "
+                             f"{CHUNK_RETURNS}")
         if self.reward_source not in LABEL_SOURCES:
             raise ValueError(f"LabelConfig.reward_source: found {self.reward_source!r}, expected one of "
                              f"{LABEL_SOURCES}")
@@ -143,7 +153,10 @@ def label_store(reward: RewardModel | None, store: TrajectoryStore, cfg: LabelCo
             done[-1] = 1.0
         acts = store.actions[o:o + T1 - 1].astype(np.float32)
         if H > 1:
-            ch = chunk_transitions(obs, acts, r, T1 - 1, bool(success[k]), H, gamma)
+            ch = chunk_transitions(obs, acts, r, T1 - 1, bool(success[k]), H, gamma,
+                                   chunk_return=cfg.chunk_return, bonus=cfg.success_bonus)
+            if cfg.chunk_return == "release":  # the release's IQL bootstraps every chunk row with gamma
+                ch["discounts"] = np.full_like(ch["discounts"], np.float32(gamma))
             for key in KEYS + ("discounts",):
                 out[key].append(ch[key])
         else:
@@ -163,6 +176,7 @@ def label_store(reward: RewardModel | None, store: TrajectoryStore, cfg: LabelCo
             "store_metadata": store.metadata, "action_chunk": H}
     if H > 1:
         info["chunk_gamma"] = float(gamma)
+        info["chunk_return"] = cfg.chunk_return
     return arrays, info
 
 
@@ -210,10 +224,12 @@ def read_transitions_info(path: str) -> dict:
 
 
 # -- checks where the labels are read --------------------------------------------------------------------
-def check_transition_chunks(arrays: dict, info: dict, action_chunk: int, gamma: float, where: str) -> int:
+def check_transition_chunks(arrays: dict, info: dict, action_chunk: int, gamma: float, where: str,
+                            chunk_return: str = "discounted", flag: str = "--offline.label.chunk-return") -> int:
     """Raise unless the labelled transitions were made with ``action_chunk`` (and, for chunks, with the
-    discount ``gamma`` and a 'discounts' column); returns action_chunk. Files from before chunking
-    count as action_chunk 1."""
+    discount ``gamma``, the ``chunk_return`` rule and a 'discounts' column); returns action_chunk. Files
+    from before chunking count as action_chunk 1, files from before chunk_return as 'discounted'.
+    ``flag`` names the setting that asked for ``chunk_return`` in the message."""
     made = int(info.get("action_chunk", 1))
     if made != int(action_chunk):
         raise ValueError(f"{where}: transitions were labelled with action_chunk={made}, but the config asks "
@@ -226,6 +242,10 @@ def check_transition_chunks(arrays: dict, info: dict, action_chunk: int, gamma: 
         if g is None or abs(float(g) - float(gamma)) > 1e-9:
             raise ValueError(f"{where}: chunk rewards were discounted with gamma={g}, but the RL gamma is "
                              f"{gamma}; relabel with the same gamma")
+        rule = info.get("chunk_return", "discounted")
+        if rule != chunk_return:
+            raise ValueError(f"{where}: chunk rewards were made with chunk_return={rule!r}, but {flag} is "
+                             f"{chunk_return!r}; relabel into a new --out or use the same rule")
     return made
 
 

@@ -90,7 +90,8 @@ def train_offline(reward_ckpt: str | None, demos: TrajectoryStore | None, iql_cf
             transitions = build_transitions(reward_ckpt, demos, cfg, gamma=iql_cfg.gamma)
             save_transitions(t_path, *transitions)
     arrays, info = transitions
-    chunk = check_transition_chunks(arrays, info, cfg.label.action_chunk, iql_cfg.gamma, t_path)
+    chunk = check_transition_chunks(arrays, info, cfg.label.action_chunk, iql_cfg.gamma, t_path,
+                                    cfg.label.chunk_return)
     obs_dim, act_dim = int(arrays["obs"].shape[1]), int(arrays["actions"].shape[1])
     run_config = dict(run_config or {})
     run_config["iql"] = config_to_json(iql_cfg)  # the config this run uses (load_offline_checkpoint reads it)

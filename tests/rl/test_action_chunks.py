@@ -58,6 +58,56 @@ def test_chunk_transitions_equal_hand_computation(terminal):
     np.testing.assert_allclose(want["next_obs"][:4], obs[3:7])  # next_obs = o_{t+H} inside the episode
 
 
+def _release_buffer_chunks(rewards, length, terminal, H, bonus):
+    """The release's chunked replay buffers, transcribed loop by loop (ActionChunkedReplayBuffer._get_samples,
+    offline_replay_buffers.py:835-955, online; H5ReplayBuffer 500-602, offline, the same for a successful
+    episode): a chunk's valid length ends at the first episode end inside it, invalid entries repeat the last
+    valid reward less the success bonus, the rewards are summed undiscounted and 'dones' is a success inside
+    the valid part. ``rewards`` hold the bonus on a successful episode's last step (as the online buffer
+    stores them). -> (summed rewards, dones) of the rows t < length."""
+    ends = [t == length - 1 for t in range(length)]
+    out_r, out_d = [], []
+    for t in range(length):
+        window = [t + k for k in range(H)]
+        end_in = [w < length and ends[w] for w in window]
+        valid = (end_in.index(True) + 1) if any(end_in) else H
+        success = terminal and any(end_in[:valid])
+        last_valid = rewards[window[valid - 1]] - bonus * success
+        out_r.append(sum(rewards[w] if k < valid else last_valid for k, w in enumerate(window)))
+        out_d.append(float(success))
+    return np.asarray(out_r, np.float64), np.asarray(out_d)
+
+
+@pytest.mark.parametrize("terminal", [True, False])
+@pytest.mark.parametrize("L", [2, 4, 9])
+def test_release_chunk_return_equals_the_release_buffers(terminal, L):
+    """chunk_return='release' (H = 4): the release's undiscounted, padded chunk sums with the bonus once, and
+    gamma^H on every row, for episodes shorter than, as long as and longer than a chunk."""
+    rng = np.random.default_rng(L)
+    T, H, gamma, bonus, O, A = 9, 4, 0.9, 64.0, 3, 2
+    obs = rng.normal(size=(T + 1, O)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (T, A)).astype(np.float32)
+    rewards = rng.uniform(0, 1, T).astype(np.float32)
+    if terminal:
+        rewards[L - 1] += bonus
+    want_r, want_d = _release_buffer_chunks(rewards.astype(np.float64), L, terminal, H, bonus)
+    plain = chunking.chunk_transitions(obs, actions, rewards, L, terminal, H, gamma)
+    for xp in (np, jnp):
+        got = chunking.chunk_transitions(obs, actions, rewards, L, terminal, H, gamma, xp=xp,
+                                         chunk_return="release", bonus=bonus)
+        assert all(np.asarray(v).dtype == np.float32 and len(v) == T for v in got.values())
+        np.testing.assert_allclose(np.asarray(got["rewards"])[:L], want_r, rtol=1e-6, atol=1e-5)
+        np.testing.assert_array_equal(np.asarray(got["dones"])[:L], want_d)
+        np.testing.assert_allclose(np.asarray(got["discounts"]), gamma ** H, rtol=1e-6)
+        for k in ("obs", "actions", "next_obs", "dones"):  # only rewards and discounts follow the rule
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(plain[k]), err_msg=k)
+    # spelled out: the last row covers one real step, its 3 padded entries repeat that step's reward
+    last = rewards[L - 1] - (bonus if terminal else 0.0)
+    assert want_r[L - 1] == pytest.approx(H * last + (bonus if terminal else 0.0), rel=1e-6)
+    with pytest.raises(ValueError, match="chunk_return='sum'.*discounted.*release"):
+        chunking.chunk_transitions(obs, actions, rewards, L, terminal, H, gamma, chunk_return="sum")
+
+
 @pytest.fixture(scope="module")
 def labelled():
     jax.config.update("jax_default_matmul_precision", "highest")
@@ -178,3 +228,32 @@ def test_batch_mix_draws_the_stated_shares():
         online.OnlineConfig(batch_mix_fractions=(0.5, 0.5, 0.5))
     with pytest.raises(ValueError, match="discounts"):
         replay.sample_by_outcome(buf, {k: v for k, v in offline.items() if k != "discounts"}, jax.random.PRNGKey(0), 8)
+
+
+def test_release_chunk_labels_record_their_rule_and_refuse_a_mismatch(labelled, tmp_path):
+    """LabelConfig.chunk_return='release': the release's chunk sums of the per-step labels (bonus once),
+    discount gamma (its IQL), recorded in the info; an offline run asking for the other rule is refused."""
+    store, params, success, (base, _) = labelled
+    H, gamma, bonus = 3, 0.9, 5.0
+    lab = LabelConfig(success_bonus=bonus, action_chunk=H, chunk_return="release")
+    ch, info = label_store(RewardModel.from_params(params, MODEL), store, lab, success=success, gamma=gamma)
+    assert info["chunk_return"] == "release" and info["chunk_gamma"] == gamma
+    np.testing.assert_allclose(ch["discounts"], gamma, rtol=1e-7)
+    for k in (0, 1):  # a successful and a failed demo
+        rows = np.nonzero((base["traj"] == k) & (base["instruction"] == base["instruction"][base["traj"] == k][0]))[0]
+        want_r, want_d = _release_buffer_chunks(base["rewards"][rows].astype(np.float64), len(rows),
+                                                bool(success[k]), H, bonus)
+        np.testing.assert_allclose(ch["rewards"][rows], want_r, rtol=1e-5, atol=1e-5, err_msg=f"traj {k}")
+        np.testing.assert_array_equal(ch["dones"][rows], want_d)
+    _, disc_info = label_store(RewardModel.from_params(params, MODEL), store,
+                               dataclasses.replace(lab, chunk_return="discounted"), success=success, gamma=gamma)
+    assert disc_info["chunk_return"] == "discounted"
+    icfg = iql.IQLConfig(hidden_dims=(16, 16), num_critics=2, batch_size=16, gamma=gamma)
+    off = OfflineConfig(steps=2, updates_per_call=2, log_every=2, ckpt_every=2, label=LabelConfig(action_chunk=H))
+    with pytest.raises(ValueError, match="chunk_return='release', but --offline.label.chunk-return is 'discounted'"):
+        train_offline(None, None, icfg, off, str(tmp_path / "x"), progress=False, transitions=(ch, info))
+    with pytest.raises(ValueError, match="chunk_return"):
+        LabelConfig(chunk_return="sum")
+    s = train_offline(None, None, icfg, dataclasses.replace(off, label=lab), str(tmp_path / "o"), progress=False,
+                      transitions=(ch, info))
+    assert s["step"] == 2 and np.isfinite(s["last/critic_loss"])

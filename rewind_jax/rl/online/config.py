@@ -77,6 +77,12 @@ class OnlineConfig:
     action_chunk: int = 1
     """H: the policy predicts chunks of H actions (act_dim = H * 4); 1 = single actions. Must equal the
     offline run's --offline.label.action-chunk (the release used 10)."""
+    chunk_return: Literal["discounted", "release"] = "discounted"
+    """With action_chunk > 1, a chunk row's reward and discount (rl/chunking.chunk_transitions):
+    'discounted' = its discounted reward over its real steps, discount gamma^h; 'release' = the release's
+    online buffer: the undiscounted sum of all H entries (past the episode end the last real step's reward
+    repeated), the success bonus once, discount gamma^H on every row (offline rows mixed in too). Must
+    equal the offline run's --offline.label.chunk-return when offline rows are mixed in."""
     chunk_execution: Literal["open_loop", "ensemble"] = "open_loop"
     """How chunks are executed (training and evaluation): 'open_loop' = sample a chunk every H steps and
     run it to its end (the release); 'ensemble' = a chunk every step, execute the temporal ensemble of
@@ -106,6 +112,7 @@ class OnlineConfig:
             ("frame_encoder", self.frame_encoder in ("state", "dinov2"), "'state' or 'dinov2'"),
             ("reward_checkpoint", self.reward_checkpoint in ("best", "last"), "'best' or 'last'"),
             ("action_chunk", self.action_chunk >= 1, ">= 1"),
+            ("chunk_return", self.chunk_return in chunking.CHUNK_RETURNS, f"one of {chunking.CHUNK_RETURNS}"),
             ("chunk_execution", self.chunk_execution in CHUNK_EXECUTIONS, f"one of {CHUNK_EXECUTIONS}"),
             ("chunk_ensemble_m", math.isfinite(self.chunk_ensemble_m) and self.chunk_ensemble_m >= 0,
              "a finite number >= 0"),

@@ -103,22 +103,24 @@ def episode_rewards(prefix, env_rewards: jax.Array, lengths: jax.Array, success:
 
 
 def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, success, text, reward_params, *,
-                    model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99):
+                    model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99,
+                    chunk_return: str = "discounted"):
     """Label env i's ended episode and insert its ``length`` transitions -> (replay, rewards (H,)).
 
     ``chunk`` > 1: the per-step rewards become chunk-level rows (chunking.chunk_transitions, discount
-    ``gamma``), one per step, with the executed actions of the chunk starting there.
+    ``gamma``, rule ``chunk_return``), one per step, with the executed actions of the chunk starting there.
     The one-episode case of _finish_episodes.
     """
     one = lambda x: jnp.reshape(jnp.asarray(x), (1,))  # noqa: E731
     replay, rewards = _finish_episodes(replay, ep, one(i), one(length), one(success), 1, text, reward_params,
-                                       model_cfg=model_cfg, source=source, bonus=bonus, chunk=chunk, gamma=gamma)
+                                       model_cfg=model_cfg, source=source, bonus=bonus, chunk=chunk, gamma=gamma,
+                                       chunk_return=chunk_return)
     return replay, rewards[0]
 
 
 def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, successes, count, text,
                      reward_params, *, model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99,
-                     label_chunk: int = 512):
+                     label_chunk: int = 512, chunk_return: str = "discounted"):
     """_finish_episode for the first ``count`` of K ended envs ``idx`` (K,) with ``lengths``, ``successes``
     (K,) bool, in one call: one batched labelling pass, then the episodes inserted in the order of ``idx``
     (the replay contents of one call per episode). Entries k >= count are padding and insert nothing.
@@ -130,8 +132,8 @@ def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, 
     def body(k, buf):
         i, length, success = idx[k], lengths[k], successes[k]
         if chunk > 1:
-            tr = chunk_transitions(ep.obs[i], ep.actions[i], rewards[k], length, success, chunk, gamma,
-                                            xp=jnp)
+            tr = chunk_transitions(ep.obs[i], ep.actions[i], rewards[k], length, success, chunk, gamma, xp=jnp,
+                                   chunk_return=chunk_return, bonus=0.0 if source == "env" else bonus)
         else:
             dones = jnp.where(success & (jnp.arange(h) == length - 1), 1.0, 0.0)
             tr = {"obs": ep.obs[i, :-1], "actions": ep.actions[i], "rewards": rewards[k],
@@ -141,7 +143,8 @@ def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, 
     return jax.lax.fori_loop(0, idx.shape[0], body, replay), rewards
 
 
-_finish_episode_jit = jax.jit(_finish_episode, static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma"),
-                              donate_argnums=0)
+_finish_episode_jit = jax.jit(_finish_episode, donate_argnums=0,
+                              static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "chunk_return"))
 _finish_episodes_jit = jax.jit(_finish_episodes, donate_argnums=0,
-                               static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "label_chunk"))
+                               static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "label_chunk",
+                                                "chunk_return"))

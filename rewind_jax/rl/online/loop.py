@@ -87,7 +87,8 @@ class OnlineRun:
         """_finish_episodes with this run's labelling settings (reward model config, source, bonus, chunks)."""
         model_cfg = self.reward.config if self.reward is not None else None
         return functools.partial(_finish_episodes_jit, model_cfg=model_cfg, source=self.cfg.reward_source,
-                                 bonus=float(self.cfg.success_bonus), chunk=self.chunk, gamma=float(self.sac_cfg.gamma))
+                                 bonus=float(self.cfg.success_bonus), chunk=self.chunk, gamma=float(self.sac_cfg.gamma),
+                                 chunk_return=self.cfg.chunk_return)
 
     @functools.cached_property
     def train_n(self):
@@ -242,7 +243,9 @@ def _offline_rows(offline_ckpt: str, cfg: OnlineConfig, gamma: float) -> dict:
     chunk = int(cfg.action_chunk)
     t_path = os.path.join(offline_ckpt, "transitions.h5")
     arrays, t_info = load_transitions(t_path)
-    check_transition_chunks(arrays, t_info, chunk, gamma, t_path)
+    check_transition_chunks(arrays, t_info, chunk, gamma, t_path, cfg.chunk_return, flag="--online.chunk-return")
+    if chunk > 1 and cfg.chunk_return == "release":  # the release's online update: gamma^H on offline rows too
+        arrays = {**arrays, "discounts": np.full_like(arrays["discounts"], np.float32(gamma) ** chunk)}
     keys_off = rb.ROW_KEYS + (("discounts",) if chunk > 1 else ())
     return {k: jnp.asarray(arrays[k], jnp.float32) for k in keys_off}
 

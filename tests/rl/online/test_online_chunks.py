@@ -22,7 +22,7 @@ from rewind_jax.envs.metaworld import MetaWorldConfig
 from rewind_jax.rl.labels import save_transitions
 from rewind_jax.reward.model import RewardModelConfig
 from rewind_jax.reward.trainer import RewardTrainConfig, create_state, load_reward_checkpoint
-from rewind_jax.rl import iql, online, replay as rb, sac
+from rewind_jax.rl import chunking, iql, online, replay as rb, sac
 from rewind_jax.rl.offline import load_offline_checkpoint
 
 W, E, P, A, CH = 64, 384, 4, 4, 5
@@ -156,6 +156,16 @@ def test_chunked_episode_end_with_success_is_terminal_and_padded(runs):
     np.testing.assert_array_equal(np.asarray(ch.dones[:L]), [0, 0, 1, 1, 1, 1, 1])
     assert float(ch.rewards[L - 1]) == pytest.approx(float(one.rewards[L - 1]))  # holds the success bonus
     assert float(jnp.abs(ch.rewards[L:]).sum()) == 0.0
+    # --online.chunk-return release: the rows chunk_transitions makes by the release's rule, inside the jit
+    rel, _ = online._finish_episode_jit(rb.create(64, O, CH * A, discounts=True), ep, 0, L, True, text, params,
+                                        chunk=CH, gamma=0.9, chunk_return="release", **kw)
+    want = chunking.chunk_transitions(np.asarray(ep.obs[0]), np.asarray(ep.actions[0]), r1, L,
+                                      True, CH, 0.9, chunk_return="release", bonus=10.0)
+    assert int(rel.size) == L
+    np.testing.assert_allclose(np.asarray(rel.rewards[:L]), want["rewards"][:L], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(rel.discounts[:L]), 0.9 ** CH, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(rel.dones[:L]), np.asarray(ch.dones[:L]))
+    np.testing.assert_allclose(float(rel.rewards[L - 1]), CH * (r1[L - 1] - 10.0) + 10.0, rtol=1e-5)
 
 
 def test_chunked_resume_after_stop_matches_uninterrupted(runs):
