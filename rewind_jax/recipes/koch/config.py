@@ -119,6 +119,15 @@ class KochOfflineConfig:
     seed: int = 0
     """PRNG seed."""
 
+    def __post_init__(self):
+        # the chunked policy's chunks come from --chunked.chunk-len (rl/chunked_iql.chunk_dataset), not from
+        # the MetaWorld labelling's chunk fields: refuse them rather than ignore them
+        for name, default in (("action_chunk", 1), ("chunk_return", "discounted")):
+            if getattr(self.label, name) != default:
+                raise ValueError(f"KochOfflineConfig.label.{name}: found {getattr(self.label, name)!r}, expected "
+                                 f"{default!r}; the Koch recipe's chunks are --chunked.chunk-len "
+                                 "(ChunkedConfig.chunk_len), labelled per step")
+
 
 @dataclasses.dataclass(frozen=True)
 class KochOnlineConfig:

@@ -54,3 +54,25 @@ def test_unread_prefixes_do_not_hide_the_recipes_own_sections():
     assert "offline." in prefixes and "offline:" in prefixes and "iql." in prefixes
     for name in READS + NAMES:  # e.g. 'offline.' must not swallow 'koch_offline.' or 'offline_ckpt'
         assert not any(f"{name}.x: 1 != 2".startswith(p) or f"{name}: 1 != 2".startswith(p) for p in prefixes), name
+
+
+@pytest.mark.parametrize("flag,value", [("--koch-offline.label.action-chunk", "10"),
+                                        ("--koch-offline.label.chunk-return", "release")])
+def test_metaworld_chunk_fields_are_refused_not_ignored(flag, value, capsys):
+    """The Koch recipe chunks with --chunked.chunk-len; the MetaWorld labelling's chunk fields would do
+    nothing there, so the command line refuses them with the field's name (tyro prints the message)."""
+    import sys
+
+    from rewind_jax.recipes.koch.config import KochOfflineConfig
+    from tests.paths import ROOT
+    sys.path.insert(0, ROOT)
+    import train  # the repo-root script
+
+    with pytest.raises(SystemExit) as e:
+        train.parse(["--phase", "offline", "--preset", "koch", flag, value])
+    assert e.value.code == 2
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert "KochOfflineConfig.label." in err and "--chunked.chunk-len" in err, err
+    with pytest.raises(ValueError, match=r"label\.chunk_return: found 'release'.*--chunked\.chunk-len"):
+        KochOfflineConfig(label=LabelConfig(chunk_return="release"))
+    assert KochOfflineConfig().label.action_chunk == 1  # the defaults pass
