@@ -97,7 +97,8 @@ def test_reward_folder_both_splits_one_compile(setup, tmp_path, capsys):
     assert ck["short"] == "last step 4" and ck["selected_on"] is None and not ck["test_set_selected"]
     assert printed.startswith("checkpoint: last (step 4)")
     assert m["data"]["eval"] == {"demos": os.path.join(setup["data"], "eval_demos.emb.h5"),
-                                 "rollouts": os.path.join(setup["data"], "eval_rollouts.emb.h5")}
+                                 "rollouts": os.path.join(setup["data"], "eval_rollouts.emb.h5"),
+                                 "frame_dtype": {"demos": "float32", "rollouts": "float32"}}  # 8-D: float32
     assert m["data"]["train"]["demos"].endswith("train_demos.emb.h5")
     assert set(m["splits"]) == {"eval", "train"}
     ev, tr = m["splits"]["eval"], m["splits"]["train"]
