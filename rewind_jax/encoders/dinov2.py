@@ -10,7 +10,10 @@ Position resampling matches ``torch.nn.functional.interpolate(mode="bicubic", al
 exactly: plain Keys cubic (a=-0.75, edge-clamped) for ``Dinov2Model``, and the antialiased variant
 (a=-0.5, support scaled by the downsampling factor, truncated and renormalised at the borders) for
 ``Dinov2WithRegistersModel``, which passes ``antialias=True``. Both are separable, so the resampling is
-two small fixed matrices computed once on the host.
+two small fixed matrices computed once on the host. transformers resamples by output size; the original
+torch.hub ``dinov2_vitb14`` that the ReWiND release embedded its frames with resamples by the scale
+factor (out + 0.1) / grid (``interpolate_offset=0.1``): ``Dinov2Config.pos_offset``, set by
+``load_frame_encoder(..., pos_interpolation="release")``. Its register models use no offset.
 """
 
 from __future__ import annotations
@@ -45,6 +48,11 @@ class Dinov2Config:
     layer_norm_eps: float = 1e-6
     qkv_bias: bool = True
     antialias: bool = False  # Dinov2WithRegistersModel interpolates positions with antialias=True
+    pos_offset: float = 0.0
+    """0: positions resampled to the input grid by size, as transformers does. 0.1: as the original
+    torch.hub models (facebookresearch/dinov2 ``interpolate_offset``, which the ReWiND release ran),
+    which pass ``scale_factor=(out + 0.1) / grid`` and so sample the checkpoint grid at slightly other
+    points (12% relative change of the resampled embeddings from 37x37 to 16x16)."""
 
     @property
     def grid(self) -> int:
@@ -101,10 +109,14 @@ def _cubic(x: np.ndarray, a: float) -> np.ndarray:
     return np.where(x < 1, near, np.where(x < 2, far, 0.0))
 
 
-def bicubic_matrix(in_size: int, out_size: int, antialias: bool = False) -> np.ndarray:
-    """(out_size, in_size) float64 matrix M with ``M @ v`` == torch bicubic resize of v (align_corners=False)."""
+def bicubic_matrix(in_size: int, out_size: int, antialias: bool = False, offset: float = 0.0) -> np.ndarray:
+    """(out_size, in_size) float64 matrix M with ``M @ v`` == torch bicubic resize of v (align_corners=False):
+    by size, or with ``offset`` > 0 by ``scale_factor=(out_size + offset) / in_size`` (torch then maps output
+    pixel i to source (i + 0.5) / scale_factor - 0.5, not the size ratio)."""
     m = np.zeros((out_size, in_size), np.float64)
-    scale = in_size / out_size
+    if offset and antialias:
+        raise ValueError("bicubic_matrix: an offset scale factor with antialias is not a torch.hub DINOv2 setting")
+    scale = in_size / (out_size + offset) if offset else in_size / out_size
     if not antialias:
         for i in range(out_size):
             src = scale * (i + 0.5) - 0.5
@@ -129,12 +141,13 @@ def bicubic_matrix(in_size: int, out_size: int, antialias: bool = False) -> np.n
     return m
 
 
-def resample_position_grid(pos: jnp.ndarray, grid: int, out_h: int, out_w: int, antialias: bool) -> jnp.ndarray:
-    """(grid*grid, D) patch position embeddings -> (out_h*out_w, D), in float32."""
+def resample_position_grid(pos: jnp.ndarray, grid: int, out_h: int, out_w: int, antialias: bool,
+                           offset: float = 0.0) -> jnp.ndarray:
+    """(grid*grid, D) patch position embeddings -> (out_h*out_w, D), in float32 (``offset``: Dinov2Config.pos_offset)."""
     if (out_h, out_w) == (grid, grid):
         return pos.astype(jnp.float32)
-    mh = jnp.asarray(bicubic_matrix(grid, out_h, antialias), jnp.float32)
-    mw = jnp.asarray(bicubic_matrix(grid, out_w, antialias), jnp.float32)
+    mh = jnp.asarray(bicubic_matrix(grid, out_h, antialias, offset), jnp.float32)
+    mw = jnp.asarray(bicubic_matrix(grid, out_w, antialias, offset), jnp.float32)
     g = pos.astype(jnp.float32).reshape(grid, grid, -1)
     out = jnp.einsum("hi,wj,ijd->hwd", mh, mw, g, precision=jax.lax.Precision.HIGHEST)
     return out.reshape(out_h * out_w, -1)
@@ -271,7 +284,7 @@ class Dinov2(nn.Module):
         cls = self.param("cls_token", nn.initializers.normal(0.02), (1, 1, c.hidden_size), jnp.float32)
         pos = self.param("position_embeddings", nn.initializers.normal(0.02), (1, c.grid * c.grid + 1, c.hidden_size),
                          jnp.float32)
-        patch_pos = resample_position_grid(pos[0, 1:], c.grid, gh, gw, c.antialias)
+        patch_pos = resample_position_grid(pos[0, 1:], c.grid, gh, gw, c.antialias, c.pos_offset)
         x = x + patch_pos[None].astype(self.dtype)
         cls_tok = (cls + pos[:, :1]).astype(self.dtype)
         parts = [jnp.broadcast_to(cls_tok, (b, 1, c.hidden_size))]

@@ -266,6 +266,10 @@ class EncodeArgs:
     """'release' ([-1, 1]) or 'imagenet' (mean/std)"""
     crop: int = 224
     """centre crop side in pixels (no resize)"""
+    pos_interpolation: Literal["transformers", "release"] = "transformers"
+    """DINOv2 position-grid resampling: 'transformers' (by size, as transformers' Dinov2Model) or 'release'
+    (as the torch.hub dinov2_vitb14 the ReWiND release embedded its files with; the encoder's name gets
+    '-hubpos'): use 'release' for frames that must match the release's embedding files"""
     state_width: int = 768
     """width of the state pseudo-encoder's output"""
     state_mode: str = "pad"
@@ -297,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> TrajectoryStore:
                                 seed=a.state_seed, batch_size=a.batch_size)
     else:
         fe = load_frame_encoder(a.frame_encoder, a.frame_weights, a.dtype, batch_size=a.batch_size,
-                                crop=a.crop, normalization=a.normalization)
+                                crop=a.crop, normalization=a.normalization, pos_interpolation=a.pos_interpolation)
     te = load_text_encoder(a.text_weights)
     instructions = a.instructions
     if instructions == "metaworld":

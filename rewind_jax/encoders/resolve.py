@@ -62,7 +62,8 @@ def frame_encoder_for(kind: str, trained_on: str | None, frame_dim: int, path: s
         if trained_on and trained_on.startswith("state-"):
             raise ValueError(f"frame_encoder='dinov2', but the {where} was trained on {trained_on!r} "
                              "(state) embeddings; use frame_encoder='state'")
-        fe = _frame_encoder("dinov2", path, dtype, _weights_stamp(path))
+        pos = "release" if (trained_on or "").endswith("-hubpos") else "transformers"  # as the embeddings were made
+        fe = _frame_encoder("dinov2", path, dtype, _weights_stamp(path), pos_interpolation=pos)
     else:
         raise ValueError(f"frame_encoder: found {kind!r}, expected 'state' or 'dinov2'")
     if trained_on and fe.name != trained_on:

@@ -351,7 +351,8 @@ class RewardModel:
                 raise ModelFolderError(f"{where}.source: not recorded; pass the DINOv2 weights (a folder or Hub id)")
             enc = load_frame_encoder("dinov2", src, kw.pop("dtype", fe.get("dtype", "float32")),
                                      crop=int(prep.get("crop", 224)), normalization=prep.get("normalization", "release"),
-                                     pooling=fe.get("pooling", "cls"), **kw)
+                                     pooling=fe.get("pooling", "cls"),
+                                     pos_interpolation=fe.get("pos_interpolation", "transformers"), **kw)
             rev = fe.get("revision")
             if weights is None and rev and enc.metadata.get("revision") not in (None, rev):
                 raise ModelFolderError(f"{where}.revision: the weights at {src} are {enc.metadata.get('revision')!r}, "

@@ -183,3 +183,68 @@ def test_preprocess():
         preprocess_frames(f[:, :100], 224)
     with pytest.raises(ValueError, match="uint8"):
         preprocess_frames(f.astype(np.float32), 224)
+
+
+@pytest.mark.parametrize("sizes", [(37, 16), (5, 3), (5, 8), (5, 7)])
+def test_bicubic_matrix_with_the_hub_offset_matches_torch_scale_factor(sizes):
+    """offset 0.1 == torch bicubic by scale_factor (out + 0.1) / in, as torch.hub DINOv2 resamples."""
+    i, o = sizes
+    x = torch.randn(1, 2, i, i, dtype=torch.float64)
+    sf = (o + 0.1) / i
+    y = torch.nn.functional.interpolate(x, scale_factor=(sf, sf), mode="bicubic", align_corners=False).numpy()
+    m = bicubic_matrix(i, o, offset=0.1)
+    np.testing.assert_allclose(np.einsum("hi,wj,cij->chw", m, m, x[0].numpy()), y[0], atol=1e-10)
+    assert np.abs(m - bicubic_matrix(i, o)).max() > 1e-3  # not the by-size matrix
+    with pytest.raises(ValueError, match="antialias"):
+        bicubic_matrix(i, o, antialias=True, offset=0.1)
+
+
+def _hub_interpolate_pos_encoding(self, embeddings, height, width):
+    """facebookresearch/dinov2 DinoVisionTransformer.interpolate_pos_encoding (interpolate_offset=0.1,
+    interpolate_antialias=False: its dinov2_vit*14 hub models, which the ReWiND release ran), on
+    transformers' Dinov2Embeddings: the patch grid resampled with scale_factor (grid' + 0.1) / M."""
+    npatch, n = embeddings.shape[1] - 1, self.position_embeddings.shape[1] - 1
+    if npatch == n and height == width:
+        return self.position_embeddings
+    pos = self.position_embeddings.float()
+    dim, p = embeddings.shape[-1], self.patch_embeddings.patch_size[0]
+    h0, w0, M = height // p, width // p, int(n ** 0.5)
+    patch = torch.nn.functional.interpolate(pos[:, 1:].reshape(1, M, M, dim).permute(0, 3, 1, 2),
+                                            scale_factor=((h0 + 0.1) / M, (w0 + 0.1) / M), mode="bicubic",
+                                            antialias=False)
+    assert patch.shape[-2:] == (h0, w0)
+    return torch.cat((pos[:, :1], patch.permute(0, 2, 3, 1).reshape(1, -1, dim)), dim=1)
+
+
+def test_release_pos_interpolation_matches_the_torch_hub_models(checkpoint, monkeypatch):
+    """pos_interpolation='release' gives the torch.hub model's embeddings (a transformers model with the hub's
+    position resampling); plain models get the '-hubpos' name, register models are unchanged (the hub's
+    register models use no offset); the online phase rebuilds the variant its embeddings were made with."""
+    from transformers.models.dinov2 import modeling_dinov2
+
+    from rewind_jax.encoders.resolve import frame_encoder_for
+
+    m, d, reg, *_ = checkpoint
+    frames = np.random.RandomState(1).randint(0, 256, (3, 60, 80, 3)).astype(np.uint8)
+    hf = load_frame_encoder("dinov2", str(d), crop=56)
+    hub = load_frame_encoder("dinov2", str(d), crop=56, pos_interpolation="release")
+    top, left = crop_offsets(60, 80, 56)
+    x = torch.from_numpy(frames[:, top:top + 56, left:left + 56].astype(np.float32) / 127.5 - 1.0).permute(0, 3, 1, 2)
+    if reg:
+        assert hub.name == hf.name and "hubpos" not in hub.name
+        np.testing.assert_array_equal(np.asarray(hub(frames)), np.asarray(hf(frames)))
+        return
+    assert hub.name == hf.name + "-hubpos" and hub.metadata["pos_interpolation"] == "release"
+    assert hf.metadata["pos_interpolation"] == "transformers"
+    monkeypatch.setattr(modeling_dinov2.Dinov2Embeddings, "interpolate_pos_encoding", _hub_interpolate_pos_encoding)
+    with torch.no_grad():
+        ref = m(x).pooler_output.numpy()
+    np.testing.assert_allclose(np.asarray(hub(frames)), ref, atol=1e-5, rtol=0)
+    assert np.abs(np.asarray(hf(frames)) - ref).max() > 1e-3  # the transformers resampling is not the hub's
+    with pytest.raises(ValueError, match="pos_interpolation.*'transformers', 'release'"):
+        load_frame_encoder("dinov2", str(d), pos_interpolation="hub")
+    # a store of '-hubpos' embeddings: the online phase builds that variant (crop 224 here: the default name)
+    want = load_frame_encoder("dinov2", str(d), pos_interpolation="release").name
+    assert frame_encoder_for("dinov2", want, 32, path=str(d)).name == want
+    assert frame_encoder_for("dinov2", want[:-len("-hubpos")], 32, path=str(d)).metadata["pos_interpolation"] \
+        == "transformers"
