@@ -257,3 +257,16 @@ def test_release_chunk_labels_record_their_rule_and_refuse_a_mismatch(labelled, 
     s = train_offline(None, None, icfg, dataclasses.replace(off, label=lab), str(tmp_path / "o"), progress=False,
                       transitions=(ch, info))
     assert s["step"] == 2 and np.isfinite(s["last/critic_loss"])
+    # mixed into online batches under --online.chunk-return release, the offline rows get gamma^H (the
+    # release's RLPD update); the other rule is refused
+    from rewind_jax.rl.labels import save_transitions
+    from rewind_jax.rl.online.loop import _offline_rows
+
+    (tmp_path / "t").mkdir()
+    save_transitions(str(tmp_path / "t" / "transitions.h5"), ch, info)
+    ocfg = online.OnlineConfig(action_chunk=H, chunk_return="release", offline_ratio=0.5)
+    rows = _offline_rows(str(tmp_path / "t"), ocfg, gamma)
+    np.testing.assert_allclose(np.asarray(rows["discounts"]), gamma ** H, rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(rows["rewards"]), ch["rewards"])
+    with pytest.raises(ValueError, match="chunk_return='release', but --online.chunk-return is 'discounted'"):
+        _offline_rows(str(tmp_path / "t"), dataclasses.replace(ocfg, chunk_return="discounted"), gamma)
