@@ -248,3 +248,12 @@ def test_release_pos_interpolation_matches_the_torch_hub_models(checkpoint, monk
     assert frame_encoder_for("dinov2", want, 32, path=str(d)).name == want
     assert frame_encoder_for("dinov2", want[:-len("-hubpos")], 32, path=str(d)).metadata["pos_interpolation"] \
         == "transformers"
+    # a reward model trained on '-hubpos' embeddings rebuilds that encoder from its recorded description
+    from rewind_jax.reward.handle import RewardModel
+    from rewind_jax.reward.model import RewardModelConfig, init_params
+
+    rcfg = RewardModelConfig(frame_dim=32, text_dim=4, d_model=16, num_heads=2, num_layers=1, ff_dim=32, head_dim=8)
+    rm = RewardModel.from_params(init_params(jax.random.PRNGKey(0), rcfg), rcfg, frame_encoder=hub.metadata)
+    rebuilt = rm.build_frame_encoder()
+    assert rebuilt.name == hub.name
+    np.testing.assert_array_equal(np.asarray(rebuilt(frames)), np.asarray(hub(frames)))
