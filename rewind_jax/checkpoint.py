@@ -75,6 +75,7 @@ LEGACY_VALUES: dict[str, Any] = {
     "merged_passes": "none",  # IQL: separate actor / critic / target passes before
     "instruction_store": None,  # online
     "action_chunk": 1,  # online, labelling
+    "reward_frame": "next",  # offline labelling, online: action t got the progress after it before
     "chunk_return": "discounted",  # online, labelling: chunk rewards were discounted sums before
     "chunk_execution": "open_loop",
     "chunk_ensemble_m": 0.01,

@@ -38,7 +38,7 @@ import numpy as np
 from rewind_jax.data.store import TrajectoryStore
 from rewind_jax.files import atomic_path
 from rewind_jax.reward.handle import RewardModel
-from rewind_jax.reward.labeling import action_rewards
+from rewind_jax.reward.labeling import REWARD_FRAMES, action_rewards
 from rewind_jax.rl.chunking import CHUNK_RETURNS, chunk_transitions
 
 LABEL_SOURCES = ("rewind", "sparse")
@@ -62,6 +62,10 @@ class LabelConfig:
     """'rewind': progress R(o_0..o_t+1, z) + the success bonus; 'sparse': the success bonus alone on the
     last action of each successful demo, 0 elsewhere (the paper's Sparse / Pre-train baselines; no
     reward model needed)."""
+    reward_frame: Literal["next", "current"] = "next"
+    """Which prefix rewards action t: 'next' = R(o_0..o_{t+1}, z), the progress after it (the release);
+    'current' = R(o_0..o_t, z), the progress at the frame it is taken from (the paper's r_t = R(o_1:t, z)).
+    Recorded in transitions.h5; the online phase's --online.reward-frame is its own setting."""
     all_instructions: bool = True
     """Label each trajectory once per training instruction of its task (release); False = canonical only."""
     chunk: int = 256
@@ -81,6 +85,9 @@ class LabelConfig:
     def __post_init__(self):
         if int(self.action_chunk) < 1:
             raise ValueError(f"LabelConfig.action_chunk: found {self.action_chunk}, expected >= 1")
+        if self.reward_frame not in REWARD_FRAMES:
+            raise ValueError(f"LabelConfig.reward_frame: found {self.reward_frame!r}, expected one of "
+                             f"{REWARD_FRAMES}")
         if self.chunk_return not in CHUNK_RETURNS:
             raise ValueError(f"LabelConfig.chunk_return: found {self.chunk_return!r}, expected one of "
                              f"{CHUNK_RETURNS}")
@@ -136,9 +143,9 @@ def label_store(reward: RewardModel | None, store: TrajectoryStore, cfg: LabelCo
             raise ValueError("label_store: reward_source='rewind' needs the reward model (a RewardModel)")
         prefix = np.asarray(reward.device_prefix_rewards(jnp.asarray(frames[idx]), jnp.asarray(lengths[idx]),
                                                          jnp.asarray(txt), chunk=cfg.chunk))[:n_pairs]
-    # reward of action t -> progress at frame t + 1, + the bonus on a successful trajectory's last action
+    # reward of action t -> progress at frame t + 1 (or t), + the bonus on a successful trajectory's last action
     rewards = action_rewards(prefix, store.lengths[traj].astype(np.int64) - 1, success[traj], cfg.success_bonus,
-                             horizon=frames.shape[1] - 1)
+                             horizon=frames.shape[1] - 1, reward_frame=cfg.reward_frame)
     H = int(cfg.action_chunk)
     out = {k: [] for k in KEYS + ("traj", "instruction", "t") + (("discounts",) if H > 1 else ())}
     for p, (k, i) in enumerate(pairs):
@@ -172,7 +179,7 @@ def label_store(reward: RewardModel | None, store: TrajectoryStore, cfg: LabelCo
     info = {"num_pairs": n_pairs, "num_transitions": int(len(arrays["rewards"])),
             "obs_layout": {"instruction": store.text_dim, "frame": store.frame_dim,
                            "proprio": 0 if store.proprio is None else int(store.proprio.shape[1])},
-            "success_bonus": cfg.success_bonus, "reward_source": cfg.reward_source,
+            "success_bonus": cfg.success_bonus, "reward_source": cfg.reward_source, "reward_frame": cfg.reward_frame,
             "store_metadata": store.metadata, "action_chunk": H}
     if H > 1:
         info["chunk_gamma"] = float(gamma)

@@ -74,6 +74,29 @@ def test_labels_match_direct_prefix_rewards(store):
         np.testing.assert_array_equal(arrays["actions"][rows], store.actions[o:o + len(rows)])
 
 
+def test_paper_reward_frame_labels_action_t_with_the_progress_at_frame_t(store):
+    """--offline.label.reward-frame current (the paper's r_t = R(o_1:t, z)): action t gets the progress of the
+    prefix ending at the frame it is taken from; recorded in the info; the default is the release's t + 1."""
+    jax.config.update("jax_default_matmul_precision", "highest")
+    params = init_params(jax.random.PRNGKey(0), MODEL)
+    rm = RewardModel.from_params(params, MODEL)
+    cur, info = label_store(rm, store, LabelConfig(success_bonus=7.0, reward_frame="current"))
+    nxt, info_n = label_store(rm, store, LabelConfig(success_bonus=7.0))
+    assert info["reward_frame"] == "current" and info_n["reward_frame"] == "next"
+    for k in (0, 3):
+        rows = np.nonzero((cur["traj"] == k) & (cur["instruction"] == cur["instruction"][cur["traj"] == k][0]))[0]
+        rows = rows[np.argsort(cur["t"][rows])]
+        direct = _direct_reward(params, store.trajectory(k), store.instructions[cur["instruction"][rows[0]]])
+        expect = direct[:-1].copy()  # action t: the progress at frame t (the 1-frame prefix for t = 0)
+        expect[-1] += 7.0
+        np.testing.assert_allclose(cur["rewards"][rows], expect, atol=1e-5)
+        np.testing.assert_allclose(cur["rewards"][rows[1:-1]], nxt["rewards"][rows[:-2]], atol=1e-6)  # one frame on
+        for key in ("obs", "actions", "next_obs", "dones"):
+            np.testing.assert_array_equal(cur[key], nxt[key])
+    with pytest.raises(ValueError, match="reward_frame"):
+        LabelConfig(reward_frame="previous")
+
+
 def test_failed_trajectories_get_no_bonus(store):
     params = init_params(jax.random.PRNGKey(0), MODEL)
     succ = np.zeros(store.num_trajectories, bool)

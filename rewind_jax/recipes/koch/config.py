@@ -127,6 +127,10 @@ class KochOfflineConfig:
                 raise ValueError(f"KochOfflineConfig.label.{name}: found {getattr(self.label, name)!r}, expected "
                                  f"{default!r}; the Koch recipe's chunks are --chunked.chunk-len "
                                  "(ChunkedConfig.chunk_len), labelled per step")
+        if self.label.reward_frame != "next":  # its online rollouts are labelled the release's way only
+            raise ValueError(f"KochOfflineConfig.label.reward_frame: found {self.label.reward_frame!r}, expected "
+                             "'next' (the Koch recipe labels its demos and rollouts with the progress after each "
+                             "action)")
 
 
 @dataclasses.dataclass(frozen=True)

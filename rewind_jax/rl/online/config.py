@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Literal
 
+from rewind_jax.reward.labeling import REWARD_FRAMES
 from rewind_jax.rl import chunking
 from rewind_jax.rl import networks as nets
 
@@ -77,6 +78,9 @@ class OnlineConfig:
     action_chunk: int = 1
     """H: the policy predicts chunks of H actions (act_dim = H * 4); 1 = single actions. Must equal the
     offline run's --offline.label.action-chunk (the release used 10)."""
+    reward_frame: Literal["next", "current"] = "next"
+    """Which prefix rewards action t ('rewind' source): 'next' = R(o_0..o_{t+1}, z_new), the progress after
+    it (the release's labelling); 'current' = R(o_0..o_t, z_new), the paper's R_psi(o_{1:t}, z_new)."""
     chunk_return: Literal["discounted", "release"] = "discounted"
     """With action_chunk > 1, a chunk row's reward and discount (rl/chunking.chunk_transitions):
     'discounted' = its discounted reward over its real steps, discount gamma^h; 'release' = the release's
@@ -112,6 +116,7 @@ class OnlineConfig:
             ("frame_encoder", self.frame_encoder in ("state", "dinov2"), "'state' or 'dinov2'"),
             ("reward_checkpoint", self.reward_checkpoint in ("best", "last"), "'best' or 'last'"),
             ("action_chunk", self.action_chunk >= 1, ">= 1"),
+            ("reward_frame", self.reward_frame in REWARD_FRAMES, f"one of {REWARD_FRAMES}"),
             ("chunk_return", self.chunk_return in chunking.CHUNK_RETURNS, f"one of {chunking.CHUNK_RETURNS}"),
             ("chunk_execution", self.chunk_execution in CHUNK_EXECUTIONS, f"one of {CHUNK_EXECUTIONS}"),
             ("chunk_ensemble_m", math.isfinite(self.chunk_ensemble_m) and self.chunk_ensemble_m >= 0,

@@ -63,20 +63,21 @@ def _start_episodes(ep: EpisodeBuffers, started: jax.Array, emb, obs) -> Episode
 
 
 def label_episode(reward_params, model_cfg, frames: jax.Array, length, text: jax.Array, env_rewards: jax.Array,
-                  success, *, source: str, bonus: float) -> jax.Array:
+                  success, *, source: str, bonus: float, reward_frame: str = "next") -> jax.Array:
     """Rewards (H,) of one episode: frames (H+1, D) zero-padded past ``length`` actions, text (E,).
 
-    'rewind': r_t = R(o_0..o_{t+1}, z) for t < length, all prefixes in one prefix_rewards call, plus
-    ``bonus`` on the last step when ``success``. 'sparse': the bonus alone. 'env': env_rewards.
-    Entries t >= length are 0.
+    'rewind': r_t = R(o_0..o_{t+1}, z) for t < length (``reward_frame='current'``: R(o_0..o_t, z)), all
+    prefixes in one prefix_rewards call, plus ``bonus`` on the last step when ``success``. 'sparse': the
+    bonus alone. 'env': env_rewards. Entries t >= length are 0.
     """
     return label_episodes(reward_params, model_cfg, frames[None], jnp.reshape(length, (1,)), text,
-                          env_rewards[None], jnp.reshape(success, (1,)), source=source, bonus=bonus)[0]
+                          env_rewards[None], jnp.reshape(success, (1,)), source=source, bonus=bonus,
+                          reward_frame=reward_frame)[0]
 
 
 def label_episodes(reward_params, model_cfg, frames: jax.Array, lengths: jax.Array, text: jax.Array,
                    env_rewards: jax.Array, success: jax.Array, *, source: str, bonus: float,
-                   chunk: int = 256) -> jax.Array:
+                   chunk: int = 256, reward_frame: str = "next") -> jax.Array:
     """label_episode for K episodes at once: frames (K, H+1, D), lengths (K,), env_rewards (K, H),
     success (K,) bool, one instruction text (E,) -> rewards (K, H); the prefixes of all K episodes go
     through one prefix_rewards call (``chunk`` clips per model call; only for source 'rewind')."""
@@ -86,25 +87,28 @@ def label_episodes(reward_params, model_cfg, frames: jax.Array, lengths: jax.Arr
         k = env_rewards.shape[0]
         prefix = reward_model.prefix_rewards(reward_params, frames, lengths + 1,
                                              jnp.broadcast_to(text, (k,) + text.shape), cfg=model_cfg, chunk=chunk)
-    return episode_rewards(prefix, env_rewards, lengths, success, source=source, bonus=bonus)
+    return episode_rewards(prefix, env_rewards, lengths, success, source=source, bonus=bonus,
+                           reward_frame=reward_frame)
 
 
 def episode_rewards(prefix, env_rewards: jax.Array, lengths: jax.Array, success: jax.Array, *, source: str,
-                    bonus: float) -> jax.Array:
+                    bonus: float, reward_frame: str = "next") -> jax.Array:
     """The online reward rule (paper eq. 6) of episodes with ``lengths`` actions: rewards (..., H) from
     env_rewards (..., H), success (...) bool and, for 'rewind', the prefix rewards (..., H+1) of frames
-    o_0..o_H (None otherwise). 'rewind': r_t = prefix[t + 1] + ``bonus`` on the success step; 'sparse':
+    o_0..o_H (None otherwise). 'rewind': r_t = prefix[t + 1] (``reward_frame='current'``: prefix[t]) +
+    ``bonus`` on the success step; 'sparse':
     the bonus alone (both reward/labeling.action_rewards, the offline labels' rule); 'env': the env's
     reward. Entries t >= length are 0."""
     h = env_rewards.shape[-1]
     if source == "env":
         return jnp.where(jnp.arange(h) < lengths[..., None], env_rewards, 0.0)
-    return action_rewards(prefix if source == "rewind" else None, lengths, success, bonus, horizon=h, xp=jnp)
+    return action_rewards(prefix if source == "rewind" else None, lengths, success, bonus, horizon=h, xp=jnp,
+                          reward_frame=reward_frame)
 
 
 def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, success, text, reward_params, *,
                     model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99,
-                    chunk_return: str = "discounted"):
+                    chunk_return: str = "discounted", reward_frame: str = "next"):
     """Label env i's ended episode and insert its ``length`` transitions -> (replay, rewards (H,)).
 
     ``chunk`` > 1: the per-step rewards become chunk-level rows (chunking.chunk_transitions, discount
@@ -114,19 +118,19 @@ def _finish_episode(replay: rb.ReplayBuffer, ep: EpisodeBuffers, i, length, succ
     one = lambda x: jnp.reshape(jnp.asarray(x), (1,))  # noqa: E731
     replay, rewards = _finish_episodes(replay, ep, one(i), one(length), one(success), 1, text, reward_params,
                                        model_cfg=model_cfg, source=source, bonus=bonus, chunk=chunk, gamma=gamma,
-                                       chunk_return=chunk_return)
+                                       chunk_return=chunk_return, reward_frame=reward_frame)
     return replay, rewards[0]
 
 
 def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, successes, count, text,
                      reward_params, *, model_cfg, source: str, bonus: float, chunk: int = 1, gamma: float = 0.99,
-                     label_chunk: int = 512, chunk_return: str = "discounted"):
+                     label_chunk: int = 512, chunk_return: str = "discounted", reward_frame: str = "next"):
     """_finish_episode for the first ``count`` of K ended envs ``idx`` (K,) with ``lengths``, ``successes``
     (K,) bool, in one call: one batched labelling pass, then the episodes inserted in the order of ``idx``
     (the replay contents of one call per episode). Entries k >= count are padding and insert nothing.
     -> (replay, rewards (K, H))."""
     rewards = label_episodes(reward_params, model_cfg, ep.frames[idx], lengths, text, ep.env_rewards[idx],
-                             successes, source=source, bonus=bonus, chunk=label_chunk)
+                             successes, source=source, bonus=bonus, chunk=label_chunk, reward_frame=reward_frame)
     h = ep.actions.shape[1]
 
     def body(k, buf):
@@ -144,7 +148,8 @@ def _finish_episodes(replay: rb.ReplayBuffer, ep: EpisodeBuffers, idx, lengths, 
 
 
 _finish_episode_jit = jax.jit(_finish_episode, donate_argnums=0,
-                              static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "chunk_return"))
+                              static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "chunk_return",
+                                               "reward_frame"))
 _finish_episodes_jit = jax.jit(_finish_episodes, donate_argnums=0,
                                static_argnames=("model_cfg", "source", "bonus", "chunk", "gamma", "label_chunk",
-                                                "chunk_return"))
+                                                "chunk_return", "reward_frame"))

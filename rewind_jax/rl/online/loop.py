@@ -88,7 +88,7 @@ class OnlineRun:
         model_cfg = self.reward.config if self.reward is not None else None
         return functools.partial(_finish_episodes_jit, model_cfg=model_cfg, source=self.cfg.reward_source,
                                  bonus=float(self.cfg.success_bonus), chunk=self.chunk, gamma=float(self.sac_cfg.gamma),
-                                 chunk_return=self.cfg.chunk_return)
+                                 chunk_return=self.cfg.chunk_return, reward_frame=self.cfg.reward_frame)
 
     @functools.cached_property
     def train_n(self):

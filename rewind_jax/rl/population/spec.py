@@ -69,6 +69,8 @@ def check_online_config(cfg: OnlineConfig) -> None:
         ("action_chunk", cfg.action_chunk == 1, "1 (action chunks: one run at a time with train_online)"),
         ("offline_ratio", cfg.offline_ratio == 0.0, "0 (the paper: no offline data during online RL)"),
         ("batch_mix", cfg.batch_mix == "uniform", "'uniform'"),
+        ("reward_frame", cfg.reward_frame == "next", "'next' (the paper's 'current': one run at a time with "
+         "train_online)"),
     ]
     for name, ok, want in unsupported:
         if not ok:

@@ -57,7 +57,8 @@ def test_unread_prefixes_do_not_hide_the_recipes_own_sections():
 
 
 @pytest.mark.parametrize("flag,value", [("--koch-offline.label.action-chunk", "10"),
-                                        ("--koch-offline.label.chunk-return", "release")])
+                                        ("--koch-offline.label.chunk-return", "release"),
+                                        ("--koch-offline.label.reward-frame", "current")])
 def test_metaworld_chunk_fields_are_refused_not_ignored(flag, value, capsys):
     """The Koch recipe chunks with --chunked.chunk-len; the MetaWorld labelling's chunk fields would do
     nothing there, so the command line refuses them with the field's name (tyro prints the message)."""
@@ -72,7 +73,7 @@ def test_metaworld_chunk_fields_are_refused_not_ignored(flag, value, capsys):
         train.parse(["--phase", "offline", "--preset", "koch", flag, value])
     assert e.value.code == 2
     err = " ".join(capsys.readouterr().err.replace("│", " ").split())
-    assert "KochOfflineConfig.label." in err and "--chunked.chunk-len" in err, err
+    assert "KochOfflineConfig.label." in err and ("--chunked.chunk-len" in err or "reward_frame" in err), err
     with pytest.raises(ValueError, match=r"label\.chunk_return: found 'release'.*--chunked\.chunk-len"):
         KochOfflineConfig(label=LabelConfig(chunk_return="release"))
     assert KochOfflineConfig().label.action_chunk == 1  # the defaults pass

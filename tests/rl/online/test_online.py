@@ -127,6 +127,16 @@ def test_episode_end_labels_equal_per_step_rewards(runs):
         np.testing.assert_array_equal(np.asarray(new.dones[:L]), np.eye(L)[-1])
         assert np.all(np.asarray(new.success[:L]) == 1.0)
         assert int((np.asarray(r) >= 10.0 - 1e-6).sum()) == 1
+    # --online.reward-frame current (the paper's R(o_1:t, z_new)): action t gets the progress at frame t,
+    # i.e. action t + 1 of the default gets action t's reward, and action 0 the 1-frame prefix's
+    one = float(step_fn(jnp.asarray(np.where(np.arange(H + 1)[:, None] < 1, frames, 0)[None]), jnp.array([1]))[0, 0])
+    cur, _ = online._finish_episode_jit(rb.create(64, O, A), ep, 0, L, True, jnp.asarray(text), params,
+                                        model_cfg=model_cfg, source="rewind", bonus=10.0, reward_frame="current")
+    expect = np.array([one] + per_step[:L - 1])
+    expect[-1] += 10.0
+    np.testing.assert_allclose(np.asarray(cur.rewards[:L]), expect, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="reward_frame"):
+        online.OnlineConfig(reward_frame="previous")
 
 
 def test_warm_start_acts_with_pretrained_actor_and_does_not_update(runs):

@@ -254,3 +254,15 @@ def test_population_refuses_a_bonus_its_offline_labels_were_not_made_with(tmp_pa
         train_population([RunSpec("reach", 0, "rewind", o_dir)], r_dir, None, SCFG,
                          dataclasses.replace(CFG, success_bonus=8.0), str(tmp_path / "x"), progress=False,
                          env_config=ENV)
+
+
+@pytest.mark.parametrize("field,value", [("action_chunk", 2), ("offline_ratio", 0.5),
+                                         ("batch_mix", "offline_failure_success"), ("reward_frame", "current")])
+def test_population_refuses_the_single_run_options_it_does_not_implement(field, value):
+    """Options only train_online implements are refused by name, not ignored."""
+    from rewind_jax.rl.population.spec import check_online_config
+
+    cfg = dataclasses.replace(online.OnlineConfig(), **{field: value})
+    with pytest.raises(ValueError, match=f"population OnlineConfig.{field}: found {value!r}"):
+        check_online_config(cfg)
+    check_online_config(online.OnlineConfig())  # the defaults pass
