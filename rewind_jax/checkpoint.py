@@ -81,6 +81,7 @@ LEGACY_VALUES: dict[str, Any] = {
     "chunk_ensemble_m": 0.01,
     "batch_mix": "uniform",
     "batch_mix_fractions": [0.5, 0.25, 0.25],
+    "decay_steps": None,  # reward: the cosine decay spanned the run's own length
     "loss_weighting": "mean",  # reward
     "task_weighting": "trajectory",  # reward sampler: every trajectory equally likely before
     "init": "flax",  # reward model: flax's default initialisers before (RewardModelConfig.init)

@@ -2,7 +2,7 @@
 
 Optimizer (REFERENCE §3, release): gradient-norm clip 1.0, coupled L2 weight decay 1e-4 (added to the
 gradient before Adam, as torch.optim.Adam(weight_decay=...) does), Adam, learning rate cosine from 1e-4
-to 1e-5 over the run's own length.
+to 1e-5 over the run's own length (``decay_steps=300000``: the release's horizon).
 
 Checkpoint selection (REFERENCE §3): the 'best' checkpoint is chosen on a validation split that is neither
 the training demos nor the data being reported on: by default one demo per training task held out of
@@ -52,7 +52,11 @@ class RewardTrainConfig:
     lr: float = 1e-4
     """Peak learning rate (Adam)."""
     final_lr: float = 1e-5
-    """Learning rate at the last step (cosine decay over the run's own length)."""
+    """Learning rate at the end of the cosine decay (then held)."""
+    decay_steps: int | None = None
+    """Length of the cosine decay from lr to final_lr: None = the run's own length (``steps``; the default);
+    300000 = the release's schedule (CosineWithMinLRScheduler(max_steps=300000)), nearly flat over 2k steps
+    (lr 1e-4 -> 9.9996e-5)."""
     weight_decay: float = 1e-4
     """Coupled L2 weight decay added to the gradient before Adam (torch Adam's weight_decay)."""
     grad_clip: float = 1.0
@@ -118,8 +122,17 @@ class RewardTrainState(flax.struct.PyTreeNode):
     rng: jax.Array  # raw uint32 key data (orbax-friendly)
 
 
+def learning_rate_schedule(cfg: RewardTrainConfig) -> optax.Schedule:
+    """lr(i) = final_lr + (lr - final_lr) * (1 + cos(pi * min(i, D) / D)) / 2 at update i = 0, 1, ..., with
+    D = decay_steps or steps (the release's CosineWithMinLRScheduler formula, stepped once per update)."""
+    if cfg.decay_steps is not None and int(cfg.decay_steps) < 1:
+        raise ValueError(f"RewardTrainConfig.decay_steps: found {cfg.decay_steps}, expected None or >= 1")
+    horizon = int(cfg.decay_steps) if cfg.decay_steps is not None else max(cfg.steps, 1)
+    return optax.cosine_decay_schedule(cfg.lr, horizon, alpha=cfg.final_lr / cfg.lr)
+
+
 def make_optimizer(cfg: RewardTrainConfig) -> optax.GradientTransformation:
-    schedule = optax.cosine_decay_schedule(cfg.lr, max(cfg.steps, 1), alpha=cfg.final_lr / cfg.lr)
+    schedule = learning_rate_schedule(cfg)
     return optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip),
         optax.add_decayed_weights(cfg.weight_decay),

@@ -1,6 +1,7 @@
 """Reward phase: learning on a small problem, checkpoints, bit-for-bit resume, multi-device parity, CLI."""
 
 import dataclasses
+import math
 import json
 import os
 import subprocess
@@ -49,6 +50,36 @@ def test_optimizer_is_clip_then_coupled_l2_adam():
     np.testing.assert_allclose(upd["w"], -1e-2 * gc / (np.abs(gc) + 1e-8), rtol=1e-5)
     sched = optax.cosine_decay_schedule(1e-2, 10, alpha=0.1)
     assert abs(float(sched(10)) - 1e-3) < 1e-9
+
+
+def _release_lr(i, max_steps, max_lr=1e-4, min_lr=1e-5):
+    """The release's CosineWithMinLRScheduler.get_lr (utils/update_utils.py), stepped once per update."""
+    if i <= max_steps:
+        return min_lr + (max_lr - min_lr) * 0.5 * (1 + math.cos(math.pi * i / max_steps))
+    return min_lr
+
+
+def test_learning_rate_schedule_own_length_and_the_releases_horizon():
+    """Default: cosine 1e-4 -> 1e-5 over the run's own steps; decay_steps=300000: the release's schedule
+    (nearly flat over 2k steps); the optimizer's first update uses lr(0) and later ones lr(i)."""
+    from rewind_jax.reward.trainer import learning_rate_schedule
+
+    own = learning_rate_schedule(RewardTrainConfig(steps=2000))
+    rel = learning_rate_schedule(RewardTrainConfig(steps=2000, decay_steps=300_000))
+    for i in (0, 1, 500, 1999, 2000, 2500):
+        assert float(own(i)) == pytest.approx(_release_lr(min(i, 2000), 2000), rel=1e-5)
+        assert float(rel(i)) == pytest.approx(_release_lr(i, 300_000), rel=1e-5)
+    assert float(rel(2000)) > 9.99e-5 and float(own(2000)) == pytest.approx(1e-5, rel=1e-5)
+    with pytest.raises(ValueError, match="decay_steps"):
+        learning_rate_schedule(RewardTrainConfig(decay_steps=0))
+    # in the optimizer: Adam's sign-like steps scale with lr(i)
+    tx = make_optimizer(RewardTrainConfig(steps=4, lr=1e-2, final_lr=1e-3, weight_decay=0.0, decay_steps=2))
+    p, g = {"w": jnp.array([1.0])}, {"w": jnp.array([0.5])}
+    st, steps = tx.init(p), []
+    for _ in range(4):
+        u, st = tx.update(g, st, p)
+        steps.append(-float(u["w"][0]))
+    np.testing.assert_allclose(steps, [_release_lr(i, 2, 1e-2, 1e-3) for i in range(4)], rtol=1e-4)
 
 
 def test_loss_falls_and_alignment_rises(stores, tmp_path):
