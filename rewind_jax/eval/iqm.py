@@ -11,7 +11,10 @@ package), with numpy only:
   (np.percentile, linear interpolation), as rliable's default `percentile` method.
 
 Scores are given per task: a (n_seeds, n_tasks) array (rliable's layout) or a list of 1-D arrays,
-one per task, which may have different numbers of seeds.
+one per task, which may have different numbers of seeds. A rectangular list of Python lists is refused
+(it would mean tasks x seeds here and seeds x tasks in rliable).
+An outside check against rliable 1.2.0 (50,000 replicates, stratified, percentile) found the same point
+estimates to float rounding and CI endpoints within Monte Carlo noise, ragged seed counts included.
 """
 
 from __future__ import annotations
@@ -32,6 +35,13 @@ def _per_task(scores) -> list[np.ndarray]:
             raise ValueError(f"scores: expected (n_seeds, n_tasks) or a list of per-task arrays, found shape {a.shape}")
         tasks = [a[:, j] for j in range(a.shape[1])]
     else:
+        rows = [s for s in scores if isinstance(s, (list, tuple))]
+        if len(rows) == len(scores) > 1 and len({len(r) for r in rows}) == 1:
+            # a rectangular list of lists reads as rows of tasks here but as rows of seeds in rliable's
+            # (n_seeds, n_tasks) layout: the two give other CIs, so neither is guessed
+            raise ValueError(f"scores: a {len(rows)} x {len(rows[0])} list of lists is ambiguous; pass "
+                             "np.asarray(scores) for the (n_seeds, n_tasks) layout, or one 1-D numpy array "
+                             "per task")
         tasks = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
     if not tasks or any(t.size == 0 for t in tasks):
         raise ValueError("scores: expected at least one task with at least one seed, found an empty task")

@@ -21,7 +21,7 @@ def test_iqm_hand_computed():
 def test_stratified_bootstrap_keeps_task_strata():
     # Task A always 0, task B always 1: every stratified replicate pools 3 zeros and 3 ones,
     # so the IQM (mean of the middle 4 = [0, 0, 1, 1]) is always 0.5 and the CI collapses.
-    est = Q.iqm_ci([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], seed=3, reps=500)
+    est = Q.iqm_ci([np.zeros(3), np.ones(3)], seed=3, reps=500)
     assert est == {"iqm": 0.5, "ci_low": 0.5, "ci_high": 0.5, "n_tasks": 2, "n_runs": 6}
     # the (n_seeds, n_tasks) array layout means the same thing
     assert Q.iqm_ci(np.array([[0.0, 1.0]] * 3), seed=3, reps=500)["ci_high"] == 0.5
@@ -63,5 +63,9 @@ def test_iqm_input_errors():
         Q.iqm([np.array([1.0]), np.array([])])
     with pytest.raises(ValueError, match="nan"):
         Q.iqm_ci([[0.1, np.nan]])
+    # rows of tasks here, rows of seeds in rliable: a rectangular list of lists is refused, not guessed
+    with pytest.raises(ValueError, match="3 x 8 list of lists is ambiguous.*np.asarray"):
+        Q.iqm_ci(np.random.default_rng(0).uniform(size=(3, 8)).tolist())
+    assert Q.iqm([[1.0, 2.0], [3.0]]) == pytest.approx(2.0)  # ragged lists can only be per task
     with pytest.raises(ValueError, match="confidence"):
         Q.iqm_ci([[0.1, 0.2]], confidence=95)
