@@ -15,7 +15,7 @@ from rewind_jax.data.synthetic import synthetic_store
 from rewind_jax.rl.labels import LabelConfig, label_store
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.model import RewardModelConfig, init_params
-from rewind_jax.rl import chunking, iql, online, replay, sac
+from rewind_jax.rl import chunking, iql, online, replay
 from rewind_jax.rl.offline import OfflineConfig, load_offline_checkpoint, train_offline
 
 MODEL = RewardModelConfig(frame_dim=16, text_dim=8, d_model=32, num_heads=2, num_layers=1, ff_dim=64, head_dim=16)
