@@ -20,7 +20,7 @@ import numpy as np
 
 from rewind_jax.data.metaworld import load_instructions
 from rewind_jax.data.store import TrajectoryStore
-from rewind_jax.encoders import FrameEncoder, load_frame_encoder, load_text_encoder
+from rewind_jax.encoders import HUB_POS_SUFFIX, FrameEncoder, load_frame_encoder, load_text_encoder
 
 _STATE_NAME = re.compile(r"^state-(pad)-(\d+)$|^state-(linear)-(\d+)-seed(\d+)$")
 
@@ -62,7 +62,7 @@ def frame_encoder_for(kind: str, trained_on: str | None, frame_dim: int, path: s
         if trained_on and trained_on.startswith("state-"):
             raise ValueError(f"frame_encoder='dinov2', but the {where} was trained on {trained_on!r} "
                              "(state) embeddings; use frame_encoder='state'")
-        pos = "release" if (trained_on or "").endswith("-hubpos") else "transformers"  # as the embeddings were made
+        pos = "release" if (trained_on or "").endswith(HUB_POS_SUFFIX) else "transformers"  # as they were made
         fe = _frame_encoder("dinov2", path, dtype, _weights_stamp(path), pos_interpolation=pos)
     else:
         raise ValueError(f"frame_encoder: found {kind!r}, expected 'state' or 'dinov2'")

@@ -2,11 +2,11 @@
 
 Action t of an episode of T+1 frames o_0..o_T (T actions) is rewarded with the progress after it,
 R(o_0..o_{t+1}, z) (the release's choice; ``reward_frame='current'`` gives the paper's R(o_0..o_t, z)),
-plus the success bonus on the last action of a successful episode. This is the one implementation of that rule: the offline labels (rl/labels.py, numpy), the
-online episode ends (rl/online, jax.numpy, inside the compiled loop), the population (rl/population) and
-the Koch recipe (its demos through rl/labels, its rollouts in recipes/koch/online.rollout_rewards) all call
-it. The prefix rewards themselves come from the reward model (reward/model.prefix_rewards,
-reward/handle.RewardModel.prefix_rewards).
+plus the success bonus on the last action of a successful episode. This is the one implementation of that
+rule: the offline labels (rl/labels.py, numpy), the online episode ends (rl/online, jax.numpy, inside the
+compiled loop), the population (rl/population) and the Koch recipe (its demos through rl/labels, its
+rollouts in recipes/koch/online.rollout_rewards) all call it. The prefix rewards themselves come from the
+reward model (reward/model.prefix_rewards, reward/handle.RewardModel.prefix_rewards).
 
 The offline transitions built from labelled demos moved to rewind_jax/rl/labels.py (they are RL data:
 chunk-level rows, the transitions file); their old names here still work, read lazily so that this

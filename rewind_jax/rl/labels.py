@@ -39,6 +39,7 @@ from rewind_jax.data.store import TrajectoryStore
 from rewind_jax.files import atomic_path
 from rewind_jax.reward.handle import RewardModel
 from rewind_jax.reward.labeling import REWARD_FRAMES, action_rewards
+from rewind_jax.rl import networks as nets
 from rewind_jax.rl.chunking import CHUNK_RETURNS, chunk_transitions
 
 LABEL_SOURCES = ("rewind", "sparse")
@@ -83,17 +84,12 @@ class LabelConfig:
     the chunk). Recorded in transitions.h5; the online phase's --online.chunk-return must match."""
 
     def __post_init__(self):
-        if int(self.action_chunk) < 1:
-            raise ValueError(f"LabelConfig.action_chunk: found {self.action_chunk}, expected >= 1")
-        if self.reward_frame not in REWARD_FRAMES:
-            raise ValueError(f"LabelConfig.reward_frame: found {self.reward_frame!r}, expected one of "
-                             f"{REWARD_FRAMES}")
-        if self.chunk_return not in CHUNK_RETURNS:
-            raise ValueError(f"LabelConfig.chunk_return: found {self.chunk_return!r}, expected one of "
-                             f"{CHUNK_RETURNS}")
-        if self.reward_source not in LABEL_SOURCES:
-            raise ValueError(f"LabelConfig.reward_source: found {self.reward_source!r}, expected one of "
-                             f"{LABEL_SOURCES}")
+        nets.check_config(self, [
+            ("action_chunk", int(self.action_chunk) >= 1, ">= 1"),
+            ("reward_frame", self.reward_frame in REWARD_FRAMES, f"one of {REWARD_FRAMES}"),
+            ("chunk_return", self.chunk_return in CHUNK_RETURNS, f"one of {CHUNK_RETURNS}"),
+            ("reward_source", self.reward_source in LABEL_SOURCES, f"one of {LABEL_SOURCES}"),
+        ])
 
 
 def policy_observation(text: np.ndarray, frames: np.ndarray, proprio: np.ndarray | None) -> np.ndarray:

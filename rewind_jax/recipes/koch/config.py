@@ -120,17 +120,15 @@ class KochOfflineConfig:
     """PRNG seed."""
 
     def __post_init__(self):
-        # the chunked policy's chunks come from --chunked.chunk-len (rl/chunked_iql.chunk_dataset), not from
-        # the MetaWorld labelling's chunk fields: refuse them rather than ignore them
-        for name, default in (("action_chunk", 1), ("chunk_return", "discounted")):
+        # MetaWorld labelling fields the recipe would ignore are refused: its chunks come from --chunked.chunk-len
+        # (rl/chunked_iql.chunk_dataset) over per-step labels, and its rollouts get the progress after each action
+        chunks = "the Koch recipe's chunks are --chunked.chunk-len (ChunkedConfig.chunk_len), labelled per step"
+        for name, default, why in (("action_chunk", 1, chunks), ("chunk_return", "discounted", chunks),
+                                   ("reward_frame", "next", "the Koch recipe labels its demos and rollouts with "
+                                                            "the progress after each action")):
             if getattr(self.label, name) != default:
                 raise ValueError(f"KochOfflineConfig.label.{name}: found {getattr(self.label, name)!r}, expected "
-                                 f"{default!r}; the Koch recipe's chunks are --chunked.chunk-len "
-                                 "(ChunkedConfig.chunk_len), labelled per step")
-        if self.label.reward_frame != "next":  # its online rollouts are labelled the release's way only
-            raise ValueError(f"KochOfflineConfig.label.reward_frame: found {self.label.reward_frame!r}, expected "
-                             "'next' (the Koch recipe labels its demos and rollouts with the progress after each "
-                             "action)")
+                                 f"{default!r}; {why}")
 
 
 @dataclasses.dataclass(frozen=True)
